@@ -1,0 +1,31 @@
+"""rimr: training, prediction, evaluation and reproduction of the two 3DRIMR stages."""
+from __future__ import annotations
+
+import click
+
+from .common import run_cli
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="rimr")
+def cli() -> None:
+    """3DRIMR trainer: radar cube -> depth image (stage 1), four depth views -> point cloud (stage 2)."""
+
+
+@cli.group()
+def train() -> None:
+    """Train a stage."""
+
+
+@cli.group()
+def predict() -> None:
+    """Run a trained stage over a dataset."""
+
+
+@cli.group()
+def evaluate() -> None:
+    """Score a trained stage on a dataset."""
+
+
+def main(argv: list[str] | None = None) -> None:
+    run_cli(cli, "rimr", argv)
