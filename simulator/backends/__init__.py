@@ -1,0 +1,1 @@
+"""Ray-cast backends behind one interface; get_backend() is the one place that chooses."""
