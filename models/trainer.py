@@ -1,0 +1,390 @@
+"""The generic conditional-GAN trainer: one loop for every stage.
+
+How a stage plugs in
+--------------------
+A stage writes a *task*: an object with the methods of `GanTask` below (duck typing; subclassing is
+optional) and a config dataclass registered with `models.config.register_task_config`. The trainer
+owns everything that does not depend on the stage: device choice, mixed precision, DistributedDataParallel,
+the data order, Adam optimisers, the learning-rate schedule, checkpoints, resume, CSV / TensorBoard logs,
+progress records and PNG snapshots. One step is
+
+    task.set_input(batch, device)            # move / reshape the batch, keep what the losses need
+    task.forward(G)                          # generator forward, keep the prediction
+    if "D" in networks:                      # discriminator step (skipped for a task without D)
+        terms = task.d_losses(D)             # dict of already-weighted loss terms; their sum is minimised
+        (sum of terms).backward(); Adam step on D
+    terms = task.g_losses(D_bare or None)    # D is passed unwrapped, with requires_grad off
+    (sum of terms).backward(); Adam step on G
+
+`task.build_networks()` returns `{"G": module}` or `{"G": module, "D": module}`; every module gets its
+own Adam (lr, betas from `[optim]`). Loss dicts are named terms, e.g. `{"G_gan": .., "G_l1": ..}`, logged
+as they are plus `G_total` / `D_total`. `task.snapshot()` returns an RGB uint8 image [H, W, 3] of the
+last batch for the PNG grid (or None). `task.extra_state()` / `load_extra_state()` may carry more.
+
+Run folder (rank 0 writes): `config.toml`-equivalent `config.json`, `log.csv`, `tb/` (TensorBoard),
+`images/step-NNNNNNN.png`, `checkpoint.pt` (the latest; written atomically). A checkpoint holds the
+models, optimisers, AMP scaler, step, epoch, config, the rig JSON read from the data and a data
+description, so `--resume` continues identically: the data order is a pure function of (seed, epoch)
+(`DistributedSampler`) and a resumed epoch skips the batches already seen; the learning rate is a pure
+function of the epoch.
+
+Several GPUs: launch with `torchrun --nproc_per_node K rimr train ...`; the trainer reads the torchrun
+environment, wraps the networks in DDP, splits the data with DistributedSampler (each rank a batch of
+`optim.batch_size`), and only rank 0 logs, draws and checkpoints.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import random
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Protocol
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+
+from rimr.simulator.errors import RimrError
+
+from .config import Config
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "rimr-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class GanTask(Protocol):
+    """What a stage provides to the trainer (see the module docstring)."""
+
+    def build_networks(self) -> dict[str, nn.Module]: ...
+    def set_input(self, batch: dict[str, Any], device: torch.device) -> None: ...
+    def forward(self, G: nn.Module) -> None: ...
+    def d_losses(self, D: nn.Module) -> dict[str, torch.Tensor]: ...
+    def g_losses(self, D: nn.Module | None) -> dict[str, torch.Tensor]: ...
+    def snapshot(self) -> np.ndarray | None: ...
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    local_rank: int = 0
+    world_size: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_kind: str) -> DistInfo:
+    """Join the torchrun process group when launched by torchrun (WORLD_SIZE > 1), else single process."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
+    return DistInfo(dist.get_rank(), int(os.environ.get("LOCAL_RANK", "0")), dist.get_world_size())
+
+
+def choose_device(setting: str, info: DistInfo) -> torch.device:
+    """The one place that picks the compute device: CUDA when asked for or present, else CPU."""
+    if setting == "cuda" or (setting == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise RimrError("train.device = 'cuda' but no CUDA device is available")
+        torch.cuda.set_device(info.local_rank)
+        return torch.device("cuda", info.local_rank)
+    return torch.device("cpu")
+
+
+def amp_dtype(setting: str, device: torch.device) -> torch.dtype | None:
+    """Autocast dtype, or None for full precision. CPU runs in float32 unless asked otherwise."""
+    if setting == "off" or (setting == "auto" and device.type != "cuda"):
+        return None
+    if setting == "fp16":
+        return torch.float16
+    if setting == "bf16" or (device.type == "cuda" and torch.cuda.is_bf16_supported()):
+        return torch.bfloat16
+    return torch.float16
+
+
+class _SkipSampler(Sampler[int]):
+    """Yields the indices of `inner` after skipping the first `skip` (resume in the middle of an epoch)."""
+
+    def __init__(self, inner: Sampler[int], skip: int) -> None:
+        self.inner, self.skip = inner, skip
+
+    def __iter__(self) -> Iterator[int]:
+        for i, idx in enumerate(self.inner):
+            if i >= self.skip:
+                yield idx
+
+    def __len__(self) -> int:
+        return max(0, len(self.inner) - self.skip)  # type: ignore[arg-type]
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _worker_init(worker_id: int) -> None:
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read and check a trainer checkpoint (a one-line RimrError if it is not one)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RimrError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise RimrError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise RimrError(f"{path}: not a rimr checkpoint")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise RimrError(f"{path}: checkpoint version {ckpt.get('version')} is not supported "
+                        f"(this code reads {CHECKPOINT_VERSION})")
+    return ckpt
+
+
+class Trainer:
+    """Train one task on one dataset into a run folder.
+
+    `task_factory(config, data_info)` builds the task; `data_info` is a JSON-able dict the task needs to
+    shape its networks (e.g. image size) and is stored in the checkpoint. `rig_json` is the rig read
+    from the data; it travels in every checkpoint. `on_log(record)` receives progress records
+    (rank 0 only): step, epoch, lr, every loss term, it/s, eta_s.
+    """
+
+    def __init__(self, config: Config, dataset: Dataset, run_dir: str | Path,
+                 task_factory: Callable[[Config, dict[str, Any]], GanTask], *,
+                 data_info: dict[str, Any] | None = None, rig_json: str | None = None,
+                 on_log: Callable[[dict[str, Any]], None] | None = None) -> None:
+        self.config = config
+        self.dataset = dataset
+        self.run_dir = Path(run_dir)
+        self.data_info = dict(data_info or {})
+        self.rig_json = rig_json
+        self.on_log = on_log
+        self.dist = init_distributed("cuda" if config.train.device != "cpu" and torch.cuda.is_available()
+                                     else "cpu")
+        self.device = choose_device(config.train.device, self.dist)
+        self.amp = amp_dtype(config.train.amp, self.device)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp == torch.float16)
+
+        if len(dataset) < config.optim.batch_size * self.dist.world_size:
+            raise RimrError(f"dataset has {len(dataset)} items, fewer than one batch "
+                            f"({config.optim.batch_size} x {self.dist.world_size} processes)")
+        seed_everything(config.train.seed)
+        self.task = task_factory(config, self.data_info)
+        nets = self.task.build_networks()
+        if "G" not in nets or set(nets) - {"G", "D"}:
+            raise RimrError(f"task networks must be 'G' and optionally 'D', got {sorted(nets)}")
+        self.bare: dict[str, nn.Module] = {k: v.to(self.device) for k, v in nets.items()}
+        self.nets: dict[str, nn.Module] = dict(self.bare)
+        if self.dist.world_size > 1:
+            for name, net in self.bare.items():
+                if config.train.sync_batchnorm:
+                    net = nn.SyncBatchNorm.convert_sync_batchnorm(net)
+                    self.bare[name] = net
+                ids = [self.device.index] if self.device.type == "cuda" else None
+                self.nets[name] = nn.parallel.DistributedDataParallel(net, device_ids=ids)
+        o = config.optim
+        self.optimizers = {k: torch.optim.Adam(v.parameters(), lr=o.lr, betas=(o.beta1, o.beta2))
+                           for k, v in self.bare.items()}
+        self.sampler = DistributedSampler(dataset, num_replicas=self.dist.world_size, rank=self.dist.rank,
+                                          shuffle=True, seed=config.train.seed, drop_last=True)
+        self.steps_per_epoch = len(self.sampler) // o.batch_size
+        self.total_steps = self.steps_per_epoch * o.epochs
+        self.step = 0
+        self._csv_fields: list[str] | None = None
+        self._tb = None
+
+    # ------------------------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "stage": self.config.stage, "config": self.config.to_dict(),
+            "rig": self.rig_json, "data_info": self.data_info,
+            "step": self.step, "epoch": self.step // max(1, self.steps_per_epoch),
+            "models": {k: v.state_dict() for k, v in self.bare.items()},
+            "optimizers": {k: v.state_dict() for k, v in self.optimizers.items()},
+            "scaler": self.scaler.state_dict(),
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
+            "extra": self.task.extra_state() if hasattr(self.task, "extra_state") else None,
+        }
+
+    def load_state_dict(self, ckpt: dict[str, Any], source: str = "checkpoint") -> None:
+        if ckpt.get("stage") != self.config.stage:
+            raise RimrError(f"{source}: is a {ckpt.get('stage')!r} checkpoint, not {self.config.stage!r}")
+        if set(ckpt["models"]) != set(self.bare):
+            raise RimrError(f"{source}: holds networks {sorted(ckpt['models'])}, expected {sorted(self.bare)}")
+        try:
+            for k, net in self.bare.items():
+                net.load_state_dict(ckpt["models"][k])
+            for k, opt in self.optimizers.items():
+                opt.load_state_dict(ckpt["optimizers"][k])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise RimrError(f"{source}: does not fit this configuration ({str(exc).splitlines()[0]})") from None
+        self.scaler.load_state_dict(ckpt["scaler"])
+        rng = ckpt.get("rng") or {}
+        if rng.get("torch") is not None:
+            torch.set_rng_state(rng["torch"])
+            np.random.set_state(rng["numpy"])
+            random.setstate(rng["python"])
+            if rng.get("cuda") is not None and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(rng["cuda"])
+        if ckpt.get("extra") is not None and hasattr(self.task, "load_extra_state"):
+            self.task.load_extra_state(ckpt["extra"])
+        self.step = int(ckpt["step"])
+
+    def resume(self, path: str | Path | None = None) -> None:
+        path = Path(path) if path else self.run_dir / "checkpoint.pt"
+        self.load_state_dict(load_checkpoint(path), str(path))
+        log.info("resumed from %s at step %d", path, self.step)
+
+    def save_checkpoint(self) -> Path | None:
+        if not self.dist.is_main:
+            return None
+        path = self.run_dir / "checkpoint.pt"
+        _atomic_save(self.state_dict(), path)
+        return path
+
+    # ------------------------------------------------------------------------------- loop
+    def _loader(self, epoch: int, skip_batches: int) -> DataLoader:
+        self.sampler.set_epoch(epoch)
+        sampler = _SkipSampler(self.sampler, skip_batches * self.config.optim.batch_size)
+        workers = self.config.train.num_workers
+        return DataLoader(self.dataset, batch_size=self.config.optim.batch_size, sampler=sampler,
+                          num_workers=workers, drop_last=True, pin_memory=self.device.type == "cuda",
+                          persistent_workers=False, worker_init_fn=_worker_init,
+                          prefetch_factor=4 if workers else None)
+
+    def _set_lr(self, epoch: int) -> float:
+        lr = self.config.optim.lr * self.config.optim.lr_factor(epoch)
+        for opt in self.optimizers.values():
+            for group in opt.param_groups:
+                group["lr"] = lr
+        return lr
+
+    def _autocast(self):
+        if self.amp is None:
+            return nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self.amp)
+
+    def train_step(self, batch: dict[str, Any]) -> dict[str, float]:
+        """One optimisation step (D then G) on one batch; returns the logged loss values."""
+        for net in self.nets.values():
+            net.train()
+        task, out = self.task, {}
+        task.set_input(batch, self.device)
+        with self._autocast():
+            task.forward(self.nets["G"])
+        if "D" in self.nets:
+            D_bare = self.bare["D"]
+            D_bare.requires_grad_(True)
+            self.optimizers["D"].zero_grad(set_to_none=True)
+            with self._autocast():
+                terms = task.d_losses(self.nets["D"])
+            total = sum(terms.values())
+            self.scaler.scale(total).backward()
+            self.scaler.step(self.optimizers["D"])
+            out.update({k: float(v.detach()) for k, v in terms.items()}, D_total=float(total.detach()))
+            # G's step sees D through its bare module: no DDP gradient sync for a net not being updated.
+            D_bare.requires_grad_(False)
+        self.optimizers["G"].zero_grad(set_to_none=True)
+        with self._autocast():
+            terms = task.g_losses(self.bare.get("D"))
+        total = sum(terms.values())
+        self.scaler.scale(total).backward()
+        self.scaler.step(self.optimizers["G"])
+        self.scaler.update()
+        if "D" in self.bare:
+            self.bare["D"].requires_grad_(True)
+        out.update({k: float(v.detach()) for k, v in terms.items()}, G_total=float(total.detach()))
+        return out
+
+    def fit(self, max_steps: int | None = None) -> dict[str, float]:
+        """Train until `max_steps` (total, counting steps before a resume) or the configured epochs."""
+        end = self.total_steps if max_steps is None else min(max_steps, self.total_steps)
+        if self.dist.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / "config.json").write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
+        cfg = self.config.train
+        last: dict[str, float] = {}
+        t0, s0 = time.perf_counter(), self.step
+        while self.step < end:
+            epoch, skip = divmod(self.step, self.steps_per_epoch)
+            lr = self._set_lr(epoch)
+            for batch in self._loader(epoch, skip):
+                last = self.train_step(batch)
+                self.step += 1
+                if not all(math.isfinite(v) for v in last.values()):
+                    raise RimrError(f"training diverged at step {self.step}: {last}")
+                if self.dist.is_main:
+                    if self.step % cfg.log_every == 0 or self.step == end:
+                        rate = (self.step - s0) / max(1e-9, time.perf_counter() - t0)
+                        self._log({"step": self.step, "epoch": epoch, "lr": lr, **last,
+                                   "it_per_s": rate, "eta_s": (end - self.step) / max(rate, 1e-9)})
+                    if cfg.image_every and self.step % cfg.image_every == 0:
+                        self._snapshot()
+                    if self.step % cfg.checkpoint_every == 0:
+                        self.save_checkpoint()
+                if self.step >= end:
+                    break
+        self.save_checkpoint()
+        if self._tb is not None:
+            self._tb.flush()
+        return last
+
+    # ------------------------------------------------------------------------------- logging
+    def _log(self, record: dict[str, Any]) -> None:
+        path = self.run_dir / "log.csv"
+        if self._csv_fields is None:
+            self._csv_fields = list(record)
+            if not path.exists() or path.stat().st_size == 0:
+                with path.open("w", newline="") as f:
+                    csv.writer(f).writerow(self._csv_fields)
+        with path.open("a", newline="") as f:
+            csv.writer(f).writerow([record.get(k, "") for k in self._csv_fields])
+        try:
+            if self._tb is None:
+                from torch.utils.tensorboard import SummaryWriter
+                self._tb = SummaryWriter(str(self.run_dir / "tb"))
+            for k, v in record.items():
+                if k not in ("step", "epoch"):
+                    self._tb.add_scalar(k, v, record["step"])
+        except ImportError:  # tensorboard is optional at run time
+            pass
+        if self.on_log is not None:
+            self.on_log(record)
+
+    def _snapshot(self) -> None:
+        image = self.task.snapshot()
+        if image is None:
+            return
+        from PIL import Image
+        folder = self.run_dir / "images"
+        folder.mkdir(exist_ok=True)
+        Image.fromarray(np.asarray(image, np.uint8)).save(folder / f"step-{self.step:07d}.png")
+        if self._tb is not None:
+            self._tb.add_image("snapshot", np.asarray(image), self.step, dataformats="HWC")
