@@ -56,7 +56,9 @@ def nearest_indices(a: torch.Tensor, b: torch.Tensor, chunk_elements: int = DEFA
 
 def _safe_norm(v: torch.Tensor) -> torch.Tensor:
     """Euclidean norm over the last axis with a zero (not NaN) gradient at the origin."""
-    return torch.sqrt(torch.clamp((v * v).sum(-1), min=1e-18))
+    sq = (v * v).sum(-1)
+    # sqrt's derivative is infinite at 0; take it on a clamped copy and pick exact zeros where sq == 0
+    return torch.where(sq > 0, torch.sqrt(sq.clamp_min(1e-30)), torch.zeros_like(sq))
 
 
 def nearest_distances(a: torch.Tensor, b: torch.Tensor, chunk_elements: int = DEFAULT_CHUNK_ELEMENTS

@@ -1,0 +1,151 @@
+"""Stage 2: networks, variants, one training step each, seeds, resume, PLY files, snapshots."""
+import numpy as np
+import pytest
+import torch
+
+from rimr.models.config import ConfigError, load_config
+from rimr.models.pointcloud_io import read_ply, write_ply
+from rimr.models.stage2 import VARIANTS, PointNetEncoder, build_networks, get_variant
+from rimr.models.stage2_task import BoxCloudDataset, make_task
+from rimr.models.trainer import Trainer
+from rimr.simulator.errors import RimrError
+
+TINY = ["task.n_points=64", "task.m_points=64", "task.mlp1=[16, 32]", "task.mlp2=[32, 64]",
+        "task.fc_hidden=[64, 64]", "task.d_hidden=32", "task.fold_grid=2", "task.fold_hidden=[32, 32]",
+        "optim.batch_size=4", "train.log_every=1", "train.image_every=0", "train.checkpoint_every=1000"]
+
+
+def tiny_config(variant="3drimr", *extra):
+    return load_config("cpu", TINY + [f"task.variant={variant}", *extra], stage="stage2")
+
+
+def tiny_data(count=8):
+    return BoxCloudDataset(count, n_points=64, gt_points=96, seed=3)
+
+
+def params(net):
+    return torch.cat([p.detach().flatten().clone() for p in net.parameters()])
+
+
+def test_generator_and_discriminator_shapes():
+    cfg = tiny_config("3drimr").task
+    G, D = build_networks(get_variant("3drimr"), cfg)
+    x = torch.rand(4, 50, 3)  # n need not equal n_points: max-pooling makes the encoder size-free
+    out = G(x)
+    assert out["points"].shape == (4, 64, 3)
+    assert D(x, out["points"]).shape == (4,)
+    G, D = build_networks(get_variant("fold"), tiny_config("fold").task)
+    out = G(x)
+    assert D is None and out["points"].shape == (4, 64, 3) and out["coarse"].shape == (4, 16, 3)
+
+
+def test_encoder_is_permutation_invariant():
+    torch.manual_seed(0)
+    enc = PointNetEncoder(tiny_config().task)
+    x = torch.rand(2, 40, 3)
+    perm = torch.randperm(40)
+    assert torch.allclose(enc(x), enc(x[:, perm]), atol=1e-6)
+
+
+def test_paper_sizes():
+    cfg = load_config("paper", stage="stage2").task
+    G, D = build_networks(get_variant(cfg.variant), cfg)
+    convs = [m for m in G.encoder.modules() if isinstance(m, torch.nn.Conv1d)]
+    assert [(c.in_channels, c.out_channels) for c in convs] == [(3, 128), (128, 256), (512, 512), (512, 1024)]
+    fcs = [m for m in G.decoder.modules() if isinstance(m, torch.nn.Linear)]
+    assert [(f.in_features, f.out_features) for f in fcs] == [(1024, 1024), (1024, 1024), (1024, 3 * 1024)]
+    head = [m for m in D.head.modules() if isinstance(m, torch.nn.Linear)]
+    assert len(head) == 2 and head[0].in_features == 2048 and head[-1].out_features == 1
+
+
+def test_variant_registry_and_config_checks():
+    assert set(VARIANTS) == {"3drimr", "dpn", "cln", "fold"}
+    assert not VARIANTS["dpn"].adversarial and not VARIANTS["cln"].iou_loss
+    with pytest.raises(KeyError, match="known: 3drimr"):
+        get_variant("nope")
+    with pytest.raises(ConfigError, match="variant"):
+        tiny_config("nope")
+    with pytest.raises(ConfigError, match="fold_grid"):
+        tiny_config("fold", "task.m_points=63")
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_one_training_step_per_variant(tmp_path, variant):
+    tr = Trainer(tiny_config(variant), tiny_data(), tmp_path, make_task)
+    before = {k: params(v) for k, v in tr.bare.items()}
+    losses = tr.fit(max_steps=1)
+    assert all(np.isfinite(v) for v in losses.values())
+    v = VARIANTS[variant]
+    assert ("G_gan" in losses) == v.adversarial and ("D_total" in losses) == v.adversarial
+    assert ("G_iou" in losses) == v.iou_loss
+    assert ("G_chamfer_coarse" in losses) == (v.decoder == "folding")
+    assert losses["G_chamfer"] > 0
+    for name, net in tr.bare.items():
+        assert not torch.equal(before[name], params(net)), f"{name} did not change"
+    assert set(tr.bare) == ({"G", "D"} if v.adversarial else {"G"})
+
+
+def test_seed_reproduces_and_differs(tmp_path):
+    runs = []
+    for i, seed in enumerate((7, 7, 8)):
+        tr = Trainer(tiny_config("3drimr", f"train.seed={seed}"), tiny_data(), tmp_path / str(i), make_task)
+        tr.fit(max_steps=3)
+        runs.append(params(tr.bare["G"]))
+    assert torch.equal(runs[0], runs[1])
+    assert not torch.equal(runs[0], runs[2])
+
+
+def test_resume_continues_identically(tmp_path):
+    data = tiny_data(12)  # 3 batches per epoch: the resume lands mid-epoch
+    straight = Trainer(tiny_config("3drimr"), data, tmp_path / "a", make_task)
+    straight.fit(max_steps=5)
+    first = Trainer(tiny_config("3drimr"), data, tmp_path / "b", make_task)
+    first.fit(max_steps=2)
+    resumed = Trainer(tiny_config("3drimr"), data, tmp_path / "b", make_task)
+    resumed.resume()
+    assert resumed.step == 2
+    resumed.fit(max_steps=5)
+    for k in ("G", "D"):
+        assert torch.equal(params(straight.bare[k]), params(resumed.bare[k]))
+
+
+def test_snapshot_is_an_image(tmp_path):
+    tr = Trainer(tiny_config("fold", "train.image_every=1"), tiny_data(), tmp_path, make_task)
+    tr.fit(max_steps=1)
+    img = tr.task.snapshot()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
+    assert (tmp_path / "images" / "step-0000001.png").is_file()
+
+
+def test_synthetic_items_are_deterministic_and_shaped():
+    a, b = tiny_data()[3], tiny_data()[3]
+    assert torch.equal(a["coarse"], b["coarse"]) and torch.equal(a["gt"], b["gt"])
+    assert a["coarse"].shape == (64, 3) and a["gt"].shape == (96, 3) and a["box"].shape == (7,)
+    assert not torch.equal(tiny_data()[4]["gt"], a["gt"])
+
+
+def test_ply_round_trip_and_independent_reader(tmp_path):
+    import trimesh
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(123, 3)).astype(np.float32)
+    cols = rng.integers(0, 256, size=(123, 3)).astype(np.uint8)
+    path = write_ply(tmp_path / "c.ply", pts, cols, comment="rimr test")
+    got, got_cols = read_ply(path)
+    assert np.array_equal(got, pts) and np.array_equal(got_cols, cols)
+    got, none = read_ply(write_ply(tmp_path / "d.ply", pts))
+    assert np.array_equal(got, pts) and none is None
+    cloud = trimesh.load(tmp_path / "d.ply")  # another PLY reader agrees on the bytes
+    assert np.allclose(np.asarray(cloud.vertices), pts)
+    header = (tmp_path / "c.ply").read_bytes()[:200]
+    assert header.startswith(b"ply\nformat binary_little_endian 1.0\n")
+
+
+def test_ply_reader_rejects_bad_files(tmp_path):
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"not a ply")
+    with pytest.raises(RimrError, match="not a PLY"):
+        read_ply(bad)
+    good = write_ply(tmp_path / "t.ply", np.zeros((10, 3)))
+    bad.write_bytes(good.read_bytes()[:-7])
+    with pytest.raises(RimrError, match="truncated"):
+        read_ply(bad)
