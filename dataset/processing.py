@@ -1,0 +1,199 @@
+"""Radar DSP in numpy: range FFT, angle FFTs -> intensity cube, Cartesian regrid, CFAR points.
+
+Pure functions; every radar constant comes from the rig. `processing_torch` has the same functions
+for torch tensors and agrees with these within float32 tolerance.
+
+Cube axes (DESIGN.md section 3): [..., azimuth, elevation, range]. Angle bins are direction cosines:
+azimuth bin i holds u = x / r = sin(az) cos(el) (equal to sin(az) at zero elevation), elevation bin j
+holds v = -y / r = sin(el); both grow with the index (to the right, upward). The virtual array sits on
+a grid of pitch g = `rig.array.grid_unit_wavelengths` in the (tx + rx) sum coarray, so an element in
+cell m sees the phase -2 pi g m u; the angle transform sums exp(+2 pi j m k / M), giving bin centres
+u_k = (k - M/2) / (M g) after fftshift. Range bin k is at k c fs / (2 S K) for a K-point range FFT.
+
+Normalisation: the range window is scaled to unit sum and the angle sum is divided by the number of
+occupied grid cells, so a single point target of IF amplitude |a| peaks at about |a| in the cube.
+Only the range axis is windowed (`rig.cube.window`); the angle FFTs are unwindowed because the
+elevation aperture can be as small as two cells.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from rimr.simulator.constants import SPEED_OF_LIGHT_M_PER_S
+from rimr.simulator.rig import Rig
+
+
+def window(name: str, n: int) -> np.ndarray:
+    """Symmetric window [n] (float64) scaled to unit sum: 'hann', 'hamming', 'blackman' or 'rect'."""
+    makers = {"hann": np.hanning, "hamming": np.hamming, "blackman": np.blackman, "rect": np.ones}
+    if name not in makers:
+        raise ValueError(f"window must be one of {', '.join(makers)}, got {name!r}")
+    w = makers[name](n).astype(np.float64)
+    return w / w.sum()
+
+
+def range_fft(if_samples: np.ndarray, window_name: str = "hann", n_fft: int | None = None,
+              axis: int = -1) -> np.ndarray:
+    """Windowed range FFT along `axis`: IF [..., N, ...] -> complex128 [..., n_fft, ...] (n_fft >= N)."""
+    x = np.asarray(if_samples)
+    n = x.shape[axis]
+    shape = [1] * x.ndim
+    shape[axis] = n
+    return np.fft.fft(x * window(window_name, n).reshape(shape), n=n_fft, axis=axis)
+
+
+def range_axis_m(rig: Rig, n_fft: int | None = None) -> np.ndarray:
+    """Range of each range-bin centre [n_fft] [m]; default n_fft = rig.cube.range_bins."""
+    k = rig.cube.range_bins if n_fft is None else n_fft
+    c = rig.chirp
+    return np.arange(k) * SPEED_OF_LIGHT_M_PER_S * c.sample_rate_hz / (2.0 * c.slope_hz_per_s * k)
+
+
+def _sines(bins: int, grid_unit: float) -> np.ndarray:
+    return (np.arange(bins) - bins // 2) / (bins * grid_unit)
+
+
+def azimuth_sines(rig: Rig) -> np.ndarray:
+    """Azimuth-bin centres [az_bins] as the direction cosine u = sin(az) cos(el)."""
+    return _sines(rig.cube.azimuth_bins, rig.array.grid_unit_wavelengths)
+
+
+def elevation_sines(rig: Rig) -> np.ndarray:
+    """Elevation-bin centres [el_bins] as sin(el)."""
+    return _sines(rig.cube.elevation_bins, rig.array.grid_unit_wavelengths)
+
+
+def grid_cells(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Occupied angle-grid cells: (cells [C, 2] (az, el), inverse [A] cell of each antenna, counts [C])."""
+    cells, inverse, counts = np.unique(rig.virtual_grid, axis=0, return_inverse=True, return_counts=True)
+    return cells, inverse.reshape(-1), counts
+
+
+def radar_cube(if_samples: np.ndarray, rig: Rig) -> np.ndarray:
+    """IF samples [..., A, N] -> magnitude cube float32 [..., az_bins, el_bins, range_bins].
+
+    Elements sharing a grid cell are averaged; empty cells are zero; the angle FFTs are zero-padded
+    to the cube size and fftshifted so that index grows with u (right) and v (up).
+    """
+    x = np.asarray(if_samples)
+    spec = rig.cube
+    if x.shape[-2] != rig.num_antennas:
+        raise ValueError(f"IF has {x.shape[-2]} antennas, rig {rig.name!r} has {rig.num_antennas}")
+    lead = x.shape[:-2]
+    r = range_fft(x, spec.window, spec.range_bins, axis=-1)  # ... A R
+    cells, inverse, counts = grid_cells(rig)
+    acc = np.zeros((len(cells),) + lead + (spec.range_bins,), np.complex128)  # C ... R
+    np.add.at(acc, inverse, np.moveaxis(r, -2, 0))
+    acc /= counts.reshape((-1,) + (1,) * (acc.ndim - 1))
+    grid = np.zeros(lead + (spec.azimuth_bins, spec.elevation_bins, spec.range_bins), np.complex128)
+    grid[..., cells[:, 0], cells[:, 1], :] = np.moveaxis(acc, 0, -2)
+    # sum_m x_m exp(+2 pi j m k / M) = M ifft; the 1 / C makes a lone target peak at its amplitude
+    scale = spec.azimuth_bins * spec.elevation_bins / len(cells)
+    cube = np.fft.ifft2(grid, axes=(-3, -2)) * scale
+    cube = np.fft.fftshift(cube, axes=(-3, -2))
+    return np.abs(cube).astype(np.float32)
+
+
+def cartesian_voxel_centres(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxel-centre coordinates of the Cartesian grid: x [X], height [H], depth [D] in metres."""
+    spec = rig.cube
+
+    def centres(bounds, n):
+        lo, hi = bounds
+        return lo + (np.arange(n) + 0.5) * (hi - lo) / n
+
+    nx, nh, nd = spec.cartesian_shape
+    return (centres(spec.x_bounds_m, nx), centres(spec.height_bounds_m, nh),
+            centres(spec.depth_bounds_m, nd))
+
+
+def cartesian_sample_indices(rig: Rig) -> np.ndarray:
+    """Fractional (az, el, range) cube indices of every Cartesian voxel centre [3, X, H, D] (float64).
+
+    Sensor frame: x right, height = -y up, depth = z forward; r = |p|, u = x / r, v = height / r.
+    """
+    x, h, d = cartesian_voxel_centres(rig)
+    xx, hh, dd = np.meshgrid(x, h, d, indexing="ij")  # X H D
+    r = np.sqrt(xx * xx + hh * hh + dd * dd)
+    spec, g = rig.cube, rig.array.grid_unit_wavelengths
+    i_az = xx / r * spec.azimuth_bins * g + spec.azimuth_bins // 2
+    i_el = hh / r * spec.elevation_bins * g + spec.elevation_bins // 2
+    i_r = r / range_axis_m(rig)[1]
+    return np.stack([i_az, i_el, i_r])
+
+
+def cartesian_cube(cube: np.ndarray, rig: Rig) -> np.ndarray:
+    """Spherical cube [..., Az, El, R] -> Cartesian cube float32 [..., X, H, D] (trilinear).
+
+    Grid bounds and shape from `rig.cube` (x_bounds_m, height_bounds_m, depth_bounds_m,
+    cartesian_shape); voxels outside the spherical cube are 0.
+    """
+    c = np.asarray(cube, np.float32)
+    idx = cartesian_sample_indices(rig)
+    lead = c.shape[:-3]
+    flat = c.reshape((-1,) + c.shape[-3:])
+    out = np.stack([ndimage.map_coordinates(v, idx, order=1, mode="grid-constant", cval=0.0)
+                    for v in flat])
+    return out.reshape(lead + idx.shape[1:]).astype(np.float32)
+
+
+def cell_to_sensor(i_az, i_el, i_r, rig: Rig) -> np.ndarray:
+    """(fractional) cube indices -> sensor-frame points [..., 3]; NaN outside the visible region."""
+    spec, g = rig.cube, rig.array.grid_unit_wavelengths
+    u = (np.asarray(i_az, np.float64) - spec.azimuth_bins // 2) / (spec.azimuth_bins * g)
+    v = (np.asarray(i_el, np.float64) - spec.elevation_bins // 2) / (spec.elevation_bins * g)
+    r = np.asarray(i_r, np.float64) * range_axis_m(rig)[1]
+    w2 = 1.0 - u * u - v * v
+    w = np.where(w2 >= 0, np.sqrt(np.maximum(w2, 0.0)), np.nan)
+    return np.stack([r * u, -r * v, r * w], axis=-1)
+
+
+def cfar_threshold(power: np.ndarray, guard: tuple[int, int, int], train: tuple[int, int, int],
+                   pfa: float) -> np.ndarray:
+    """Cell-averaging CFAR threshold for a power cube [Az, El, R] (same shape, float64).
+
+    The noise level of a cell is the mean of the training ring: cells within `guard + train` of it
+    (per axis) but outside `guard`, counting only cells inside the cube. alpha = n (pfa^(-1/n) - 1)
+    for n training cells (square-law detector, exponential noise).
+    """
+    p = np.asarray(power, np.float64)
+    outer = tuple(2 * (g + t) + 1 for g, t in zip(guard, train))
+    inner = tuple(2 * g + 1 for g in guard)
+    ones = np.ones_like(p)
+
+    def box_sum(a, size):
+        return ndimage.uniform_filter(a, size=size, mode="constant", cval=0.0) * np.prod(size)
+
+    n = box_sum(ones, outer) - box_sum(ones, inner)
+    noise = (box_sum(p, outer) - box_sum(p, inner)) / np.maximum(n, 1.0)
+    n_nominal = np.prod(outer) - np.prod(inner)
+    alpha = n_nominal * (pfa ** (-1.0 / n_nominal) - 1.0)
+    return alpha * noise
+
+
+def cfar_points(cube: np.ndarray, rig: Rig, *, guard: tuple[int, int, int] = (1, 1, 2),
+                train: tuple[int, int, int] = (2, 2, 4), pfa: float = 1e-4, peaks_only: bool = True,
+                min_range_m: float = 0.2, threshold_db: float | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Classical point extraction from one magnitude cube [Az, El, R].
+
+    CA-CFAR on power (or, with `threshold_db`, a fixed threshold that many dB below the cube peak),
+    optionally keeping only local maxima (3x3x3). Returns sensor-frame points float32 [K, 3] at the
+    detected bin centres and their cube magnitudes float32 [K], ordered by cube index.
+    """
+    mag = np.asarray(cube, np.float64)
+    if mag.ndim != 3:
+        raise ValueError(f"cfar_points takes one cube [Az, El, R], got shape {mag.shape}")
+    power = mag * mag
+    if threshold_db is None:
+        hit = power > cfar_threshold(power, guard, train, pfa)
+    else:
+        hit = power > power.max() * 10.0 ** (-threshold_db / 10.0)
+    if peaks_only:
+        hit &= mag >= ndimage.maximum_filter(mag, size=3, mode="constant", cval=0.0)
+    hit &= (np.arange(mag.shape[-1]) * range_axis_m(rig, mag.shape[-1])[1] >= min_range_m)[None, None, :]
+    i_az, i_el, i_r = np.nonzero(hit)
+    pts = cell_to_sensor(i_az, i_el, i_r, rig)
+    ok = np.all(np.isfinite(pts), axis=1)
+    return pts[ok].astype(np.float32), mag[i_az, i_el, i_r][ok].astype(np.float32)

@@ -1,0 +1,136 @@
+"""Radar DSP in torch: the functions of `processing` (same names, same conventions) for tensors.
+
+Any device, float32 / complex64; the trainer builds cubes from IF samples on the fly, on the GPU
+where there is one. Results agree with the numpy versions within float32 tolerance. Axis helpers
+return float32 tensors on `device`.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rimr.simulator.rig import Rig
+
+from . import processing as _np
+
+
+def _tensor(a: np.ndarray, device=None, dtype=torch.float32) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
+
+
+def window(name: str, n: int, device=None) -> torch.Tensor:
+    """Symmetric window [n] float32, unit sum (identical to `processing.window`)."""
+    return _tensor(_np.window(name, n), device)
+
+
+def range_fft(if_samples: torch.Tensor, window_name: str = "hann", n_fft: int | None = None,
+              axis: int = -1) -> torch.Tensor:
+    """Windowed range FFT along `axis`: complex [..., N, ...] -> complex64 [..., n_fft, ...]."""
+    x = torch.as_tensor(if_samples)
+    if not x.is_complex():
+        x = x.to(torch.complex64)
+    x = x.to(torch.complex64)
+    n = x.shape[axis]
+    shape = [1] * x.ndim
+    shape[axis] = n
+    w = window(window_name, n, x.device).reshape(shape)
+    return torch.fft.fft(x * w, n=n_fft, dim=axis)
+
+
+def range_axis_m(rig: Rig, n_fft: int | None = None, device=None) -> torch.Tensor:
+    return _tensor(_np.range_axis_m(rig, n_fft), device)
+
+
+def azimuth_sines(rig: Rig, device=None) -> torch.Tensor:
+    return _tensor(_np.azimuth_sines(rig), device)
+
+
+def elevation_sines(rig: Rig, device=None) -> torch.Tensor:
+    return _tensor(_np.elevation_sines(rig), device)
+
+
+def radar_cube(if_samples: torch.Tensor, rig: Rig) -> torch.Tensor:
+    """IF samples [..., A, N] -> magnitude cube float32 [..., az_bins, el_bins, range_bins]."""
+    x = torch.as_tensor(if_samples)
+    spec = rig.cube
+    if x.shape[-2] != rig.num_antennas:
+        raise ValueError(f"IF has {x.shape[-2]} antennas, rig {rig.name!r} has {rig.num_antennas}")
+    lead = tuple(x.shape[:-2])
+    dev = x.device
+    r = range_fft(x, spec.window, spec.range_bins, axis=-1)  # ... A R
+    cells, inverse, counts = _np.grid_cells(rig)
+    r = r.reshape((-1,) + tuple(r.shape[-2:]))  # B A R
+    acc = torch.zeros((r.shape[0], len(cells), spec.range_bins), dtype=r.dtype, device=dev)  # B C R
+    acc.index_add_(1, torch.as_tensor(inverse, device=dev), r)
+    acc = acc / _tensor(counts, dev).reshape(1, -1, 1)
+    grid = torch.zeros((r.shape[0], spec.azimuth_bins * spec.elevation_bins, spec.range_bins),
+                       dtype=r.dtype, device=dev)
+    flat_cell = torch.as_tensor(cells[:, 0] * spec.elevation_bins + cells[:, 1], device=dev)
+    grid[:, flat_cell, :] = acc
+    grid = grid.reshape(-1, spec.azimuth_bins, spec.elevation_bins, spec.range_bins)
+    scale = spec.azimuth_bins * spec.elevation_bins / len(cells)
+    cube = torch.fft.ifft2(grid, dim=(-3, -2)) * scale
+    cube = torch.fft.fftshift(cube, dim=(-3, -2))
+    return cube.abs().reshape(lead + tuple(cube.shape[-3:]))
+
+
+def cartesian_cube(cube: torch.Tensor, rig: Rig) -> torch.Tensor:
+    """Spherical cube [..., Az, El, R] -> Cartesian cube float32 [..., X, H, D] (trilinear)."""
+    c = torch.as_tensor(cube, dtype=torch.float32)
+    lead = tuple(c.shape[:-3])
+    size = c.shape[-3:]
+    idx = _np.cartesian_sample_indices(rig)  # 3 X H D: (az, el, range) fractional indices
+    # grid_sample with align_corners=True maps -1 / +1 to the first / last sample; its last grid axis
+    # is (W, H, D) of the input = (range, el, az) here
+    norm = [2.0 * idx[k] / max(size[k] - 1, 1) - 1.0 for k in range(3)]
+    grid = _tensor(np.stack([norm[2], norm[1], norm[0]], axis=-1)[None], c.device)  # 1 X H D 3
+    inp = c.reshape((1, -1) + tuple(size))  # 1 B Az El R: the batch shares one grid as channels
+    out = F.grid_sample(inp, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out.reshape(lead + tuple(out.shape[-3:]))
+
+
+def _box_sum(a: torch.Tensor, size: tuple[int, int, int]) -> torch.Tensor:
+    pad = tuple(s // 2 for s in size)
+    s = F.avg_pool3d(a[None, None], kernel_size=size, stride=1, padding=pad, count_include_pad=True)
+    return s[0, 0] * float(np.prod(size))
+
+
+def cfar_points(cube: torch.Tensor, rig: Rig, *, guard: tuple[int, int, int] = (1, 1, 2),
+                train: tuple[int, int, int] = (2, 2, 4), pfa: float = 1e-4, peaks_only: bool = True,
+                min_range_m: float = 0.2, threshold_db: float | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """CA-CFAR / threshold points of one cube [Az, El, R] (see `processing.cfar_points`).
+
+    Returns sensor-frame points float32 [K, 3] and magnitudes float32 [K] on the cube's device.
+    """
+    mag = torch.as_tensor(cube, dtype=torch.float32)
+    if mag.ndim != 3:
+        raise ValueError(f"cfar_points takes one cube [Az, El, R], got shape {tuple(mag.shape)}")
+    power = mag * mag
+    if threshold_db is None:
+        outer = tuple(2 * (g + t) + 1 for g, t in zip(guard, train))
+        inner = tuple(2 * g + 1 for g in guard)
+        ones = torch.ones_like(power)
+        n = _box_sum(ones, outer) - _box_sum(ones, inner)
+        noise = (_box_sum(power, outer) - _box_sum(power, inner)) / n.clamp_min(1.0)
+        n_nominal = float(np.prod(outer) - np.prod(inner))
+        alpha = n_nominal * (pfa ** (-1.0 / n_nominal) - 1.0)
+        hit = power > alpha * noise
+    else:
+        hit = power > power.max() * 10.0 ** (-threshold_db / 10.0)
+    if peaks_only:
+        pooled = F.max_pool3d(mag[None, None], kernel_size=3, stride=1, padding=1)[0, 0]
+        hit &= mag >= pooled
+    rng_m = range_axis_m(rig, mag.shape[-1], mag.device)
+    hit &= (rng_m >= min_range_m)[None, None, :]
+    i_az, i_el, i_r = torch.nonzero(hit, as_tuple=True)
+    spec, g = rig.cube, rig.array.grid_unit_wavelengths
+    u = (i_az.float() - spec.azimuth_bins // 2) / (spec.azimuth_bins * g)
+    v = (i_el.float() - spec.elevation_bins // 2) / (spec.elevation_bins * g)
+    r = rng_m[i_r]
+    w2 = 1.0 - u * u - v * v
+    ok = w2 >= 0
+    w = torch.sqrt(w2.clamp_min(0.0))
+    pts = torch.stack([r * u, -r * v, r * w], dim=-1)
+    return pts[ok], mag[i_az, i_el, i_r][ok]
