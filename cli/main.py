@@ -27,5 +27,13 @@ def evaluate() -> None:
     """Score a trained stage on a dataset."""
 
 
+from .stage2 import evaluate_command as stage2_evaluate, predict_command as stage2_predict  # noqa: E402
+from .stage2 import train_command as stage2_train  # noqa: E402
+
+train.add_command(stage2_train)
+predict.add_command(stage2_predict)
+evaluate.add_command(stage2_evaluate)
+
+
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr", argv)

@@ -34,6 +34,8 @@ class Stage2Config:
     n_points: int = 1024
     #: points produced by the generator
     m_points: int = 1024
+    #: ground-truth points per training item (random subset of the sample's GT cloud; 0 = all)
+    gt_points: int = 2048
     #: first shared MLP (ends in the point-feature width)
     mlp1: tuple[int, ...] = (128, 256)
     #: second shared MLP on [point feature, global feature] (ends in the global-feature width)
@@ -82,6 +84,8 @@ class Stage2Config:
         for name in ("gan_weight", "chamfer_weight", "iou_weight", "coarse_chamfer_weight"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"task.{name} must be >= 0, got {getattr(self, name)}")
+        if self.gt_points < 0:
+            raise ConfigError(f"task.gt_points must be >= 0 (0 = all), got {self.gt_points}")
         if not self.iou_sharpness >= 1:
             raise ConfigError(f"task.iou_sharpness must be >= 1, got {self.iou_sharpness}")
         if VARIANTS[self.variant].decoder == "folding" and self.m_points % (self.fold_grid ** 2):
