@@ -59,8 +59,10 @@ class Part:
     vertices: np.ndarray  #: [V, 3] float64
     faces: np.ndarray  #: [F, 3] int64
     material: str = "metal"
+    aliases: tuple[str, ...] = ()  #: other names of the part (glTF geometry and material names)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "aliases", tuple(str(a) for a in self.aliases if a))
         v = np.ascontiguousarray(self.vertices, np.float64)
         f = np.ascontiguousarray(self.faces, np.int64)
         if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
@@ -257,15 +259,16 @@ def from_trimesh(obj: trimesh.Trimesh | trimesh.Scene, *, name: str, category: s
         keep = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) > 0
         if not keep.any():
             continue
-        parts.append(Part(names[0], v, faces[keep], assign_material(names, material, prefixes)))
+        parts.append(Part(names[0], v, faces[keep], assign_material(names, material, prefixes), names[1:]))
     if not parts:
         raise RimrError(f"{source}: no triangles in the file (empty or not a surface mesh)")
     allv = np.concatenate([p.vertices for p in parts])
     lo, hi = allv.min(axis=0), allv.max(axis=0)
     shift = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
-    parts = [Part(p.name, p.vertices + shift, p.faces, p.material) for p in parts]
+    parts = [Part(p.name, p.vertices + shift, p.faces, p.material, p.aliases) for p in parts]
     asset = MeshAsset(name, category, tuple(parts), source,
-                      {"scale_to_m": float(scale_to_m), "up": up, "forward": forward})
+                      {"scale_to_m": float(scale_to_m), "up": up, "forward": forward, "material": material,
+                       "materials": prefixes})
     if check_size:
         check_plausible_size(asset)
     return asset

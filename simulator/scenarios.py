@@ -1,0 +1,198 @@
+"""Scenario presets: what surrounds the object, how it is posed, and the scene of one sample.
+
+    config = load_scenario("cars")                       # or a TOML file, see below
+    scene, object_pose = build_scene(config, asset, seed, rig, orientation=k)
+
+Presets: `cars` (road surface, car at the rig centre, yaw in 5 degree steps with +-5 degree jitter),
+`lbox-lab` (floor, four walls, the L-box and a moving distractor: a small robot with a tall flag at a
+random place per sample), `free-space` (nothing but the object). A TOML file may name a `base`
+preset and override any field:
+
+    base = "cars"
+    ground_material = "concrete"
+    yaw_step_deg = 10.0
+
+The scene of a sample depends on (config, asset, seed, rig, orientation) only.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import RimrError
+from .geometry import yaw_pose
+from .materials import get_material
+from .meshio import MeshAsset, Part, assign_material, from_trimesh
+from .rig import Rig
+from .scene import Scene, SceneObject, make_ground, make_wall
+
+#: object ids: the target is 0, clutter from 1, walls from 100, the ground 1000
+TARGET_ID, CLUTTER_ID0, WALL_ID0, GROUND_ID = 0, 1, 100, 1000
+
+#: name prefixes of car parts that are not painted metal (matched on node, geometry and glTF
+#: material names; a material the mesh's own sidecar assigns is kept)
+CAR_PART_MATERIALS = {"window": "glass", "glass": "glass", "windshield": "glass", "black": "rubber",
+                      "tire": "rubber", "tyre": "rubber", "wheel": "rubber", "rubber": "rubber"}
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Everything about a sample's scene apart from the object mesh and the rig."""
+
+    name: str = "cars"
+    ground: bool = True
+    ground_material: str = "asphalt"
+    ground_size_m: tuple[float, float] = (24.0, 24.0)
+    #: overrides the default material of every object part ("" = keep the mesh's own)
+    object_material: str = ""
+    #: part-name prefix -> material, applied to parts still on the mesh's default material
+    part_materials: dict = field(default_factory=dict)
+    yaw_step_deg: float = 5.0  #: orientation k has yaw k * yaw_step_deg ...
+    yaw_jitter_deg: float = 5.0  #: ... plus a uniform jitter in +-yaw_jitter_deg
+    position_jitter_m: float = 0.0  #: uniform x/y offset of the object from the rig centre
+    room_size_m: tuple[float, float] | None = None  #: walls on the edges of this rectangle (centred)
+    wall_height_m: float = 3.0
+    wall_material: str = "drywall"
+    distractor: bool = False  #: the flag robot of the paper's lab
+    distractor_radius_m: tuple[float, float] = (1.3, 3.0)  #: its distance from the centre
+    distractor_material: str = "metal"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ground_size_m", tuple(float(v) for v in self.ground_size_m))
+        object.__setattr__(self, "distractor_radius_m", tuple(float(v) for v in self.distractor_radius_m))
+        if self.room_size_m is not None:
+            object.__setattr__(self, "room_size_m", tuple(float(v) for v in self.room_size_m))
+            if len(self.room_size_m) != 2 or min(self.room_size_m) <= 0:
+                raise RimrError(f"scenario {self.name}: room_size_m must be two positive numbers")
+        mats = [self.ground_material, self.wall_material, self.distractor_material,
+                *self.part_materials.values()] + ([self.object_material] if self.object_material else [])
+        for m in mats:
+            try:
+                get_material(m)
+            except KeyError as exc:
+                raise RimrError(f"scenario {self.name}: {exc.args[0]}") from None
+        if self.yaw_step_deg <= 0 or self.yaw_jitter_deg < 0 or self.position_jitter_m < 0:
+            raise RimrError(f"scenario {self.name}: yaw_step_deg must be > 0, jitters >= 0")
+        lo, hi = self.distractor_radius_m
+        if not 0 <= lo <= hi:
+            raise RimrError(f"scenario {self.name}: distractor_radius_m {self.distractor_radius_m} "
+                            "must be increasing and >= 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_PRESETS: dict[str, ScenarioConfig] = {
+    "cars": ScenarioConfig("cars", part_materials=dict(CAR_PART_MATERIALS)),
+    "lbox-lab": ScenarioConfig("lbox-lab", ground_material="concrete", ground_size_m=(14.0, 14.0),
+                               object_material="cardboard", yaw_jitter_deg=5.0, room_size_m=(14.0, 14.0),
+                               distractor=True),
+    "free-space": ScenarioConfig("free-space", ground=False, part_materials=dict(CAR_PART_MATERIALS)),
+}
+
+
+def scenario_names() -> list[str]:
+    return sorted(_PRESETS)
+
+
+def get_scenario(name: str) -> ScenarioConfig:
+    """A preset; KeyError listing the presets otherwise."""
+    try:
+        return _PRESETS[name]
+    except KeyError:
+        raise KeyError(f"unknown scenario {name!r}; scenarios: {', '.join(scenario_names())} "
+                       "(or a .toml file)") from None
+
+
+def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = None) -> ScenarioConfig:
+    """A preset by name or a TOML file (optionally `base = "<preset>"`), then `overrides`."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise RimrError(f"{path}: scenario file not found")
+        try:
+            data = tomllib.loads(path.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise RimrError(f"{path}: not valid TOML ({exc})") from None
+        base = get_scenario(str(data.pop("base", "cars")))
+        data.setdefault("name", path.stem)
+        source = str(path)
+    else:
+        base, data, source = get_scenario(str(name_or_path)), {}, f"scenario {name_or_path}"
+    data.update(overrides or {})
+    known = {f.name for f in dataclasses.fields(ScenarioConfig)}
+    unknown = set(data) - known
+    if unknown:
+        raise RimrError(f"{source}: unknown key(s) {sorted(unknown)} (known: {', '.join(sorted(known))})")
+    try:
+        return dataclasses.replace(base, **data)
+    except TypeError as exc:
+        raise RimrError(f"{source}: {exc}") from None
+
+
+def _object_parts(config: ScenarioConfig, asset: MeshAsset) -> tuple[Part, ...]:
+    default = asset.meta.get("material", "metal")
+    parts = []
+    for p in asset.parts:
+        material = p.material
+        if config.object_material:
+            material = config.object_material if p.material == default else p.material
+            default_here = config.object_material
+        else:
+            default_here = default
+        if material == default_here and config.part_materials:
+            material = assign_material((p.name, *p.aliases), material, config.part_materials)
+        parts.append(Part(p.name, p.vertices, p.faces, material, p.aliases))
+    return tuple(parts)
+
+
+def _flag_robot(config: ScenarioConfig) -> MeshAsset:
+    try:
+        from .lbox import make_flag_robot
+    except ImportError as exc:
+        raise RimrError(f"scenario {config.name}: the flag robot asset is not available ({exc})") from None
+    return from_trimesh(make_flag_robot(), name="flag-robot", category="generic",
+                        material=config.distractor_material,
+                        materials={"flag": "cardboard", "wheel": "rubber", "tire": "rubber"})
+
+
+def build_scene(config: ScenarioConfig, asset: MeshAsset, seed: int, rig: Rig,
+                orientation: int | None = None) -> tuple[Scene, np.ndarray]:
+    """The scene of one sample and the object's pose (object-to-world 4x4).
+
+    orientation k gives yaw k * yaw_step_deg (+ jitter); None draws k from the seed.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(seed) >> 32 & 0xFFFFFFFF]))
+    steps = max(1, int(round(360.0 / config.yaw_step_deg)))
+    k = int(rng.integers(steps)) if orientation is None else int(orientation)
+    yaw = math.radians(k * config.yaw_step_deg + rng.uniform(-config.yaw_jitter_deg, config.yaw_jitter_deg))
+    cx, cy = rig.views.center_m
+    dx, dy = rng.uniform(-config.position_jitter_m, config.position_jitter_m, 2) if config.position_jitter_m \
+        else (0.0, 0.0)
+    pose = yaw_pose(yaw, (cx + dx, cy + dy, 0.0))
+    objects = [SceneObject(TARGET_ID, asset.name, _object_parts(config, asset), pose, "object", asset.category)]
+    if config.distractor:
+        robot = _flag_robot(config)
+        ext = asset.extents_m
+        clear = 0.5 * math.hypot(ext[0], ext[1]) + 0.5 * math.hypot(*robot.extents_m[:2])
+        lo, hi = max(config.distractor_radius_m[0], clear), max(config.distractor_radius_m[1], clear)
+        r = math.sqrt(rng.uniform(lo ** 2, hi ** 2))  # uniform by area in the annulus
+        phi = rng.uniform(0.0, 2.0 * math.pi)
+        rpose = yaw_pose(rng.uniform(0.0, 2.0 * math.pi), (cx + r * math.cos(phi), cy + r * math.sin(phi), 0.0))
+        objects.append(SceneObject.from_asset(robot, CLUTTER_ID0, rpose, role="clutter"))
+    if config.room_size_m is not None:
+        hx, hy = config.room_size_m[0] / 2, config.room_size_m[1] / 2
+        corners = [(cx - hx, cy - hy), (cx + hx, cy - hy), (cx + hx, cy + hy), (cx - hx, cy + hy)]
+        for i in range(4):
+            objects.append(make_wall(WALL_ID0 + i, corners[i], corners[(i + 1) % 4], config.wall_height_m,
+                                     config.wall_material, name=f"wall{i}"))
+    if config.ground:
+        objects.append(make_ground(GROUND_ID, config.ground_material, config.ground_size_m, (cx, cy)))
+    speckle = int(rng.integers(2 ** 62))
+    return Scene(tuple(objects), speckle_seed=speckle, name=config.name), pose
