@@ -26,5 +26,11 @@ def rigs_command() -> None:
                    f"max range {c.max_range_m:.2f} m")
 
 
+from .sim_captures import export_captures_command, import_captures_command  # noqa: E402
+
+cli.add_command(import_captures_command)
+cli.add_command(export_captures_command)
+
+
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr-sim", argv)
