@@ -149,3 +149,92 @@ def test_ply_reader_rejects_bad_files(tmp_path):
     bad.write_bytes(good.read_bytes()[:-7])
     with pytest.raises(RimrError, match="truncated"):
         read_ply(bad)
+
+
+# ------------------------------------------------------------------ a tiny dataset in the shard format
+def write_box_dataset(root, n_samples=8, gt_points=200, width=48, height=36, seed=0):
+    """Car-sized boxes seen by the rig's four views: z-buffered depth images of dense surface samples,
+    GT surface points, boxes; written with the project's shard writer so Stage2Dataset reads it."""
+    from rimr.dataset.backproject import points_to_depth
+    from rimr.dataset.shards import write_manifest, write_shard
+    from rimr.models.stage2_task import _box_surface
+    from rimr.simulator.geometry import invert_pose, transform_points
+    from rimr.simulator.rig import load_rig
+
+    rig = load_rig("3drimr-2snap", {"camera": {"width": width, "height": height}})
+    poses = rig.views.poses()  # V 4 4
+    k = rig.camera.intrinsics
+    rng = np.random.default_rng(seed)
+    depth = np.zeros((n_samples, len(poses), height, width), np.float32)
+    gts, boxes = [], []
+    for s in range(n_samples):
+        dims, yaw = rng.uniform([3.5, 1.5, 1.2], [5.0, 2.0, 1.8]), rng.uniform(-np.pi, np.pi)
+        c, sn = np.cos(yaw), np.sin(yaw)
+        rot = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]])
+        centre = np.array([0.0, 0.0, dims[2] / 2])
+        gts.append(_box_surface(rng, dims, gt_points) @ rot.T + centre)
+        dense = _box_surface(rng, dims, 40000) @ rot.T + centre
+        for v, pose in enumerate(poses):
+            depth[s, v] = points_to_depth(transform_points(invert_pose(pose), dense), k, height, width)
+        boxes.append([*centre, *dims, yaw])
+    arrays = {"camera/depth": depth, "camera/intrinsics": k.astype(np.float32),
+              "pose/sensor_to_world": np.tile(poses.astype(np.float32), (n_samples, 1, 1, 1)),
+              "object/points": np.array(gts, np.float32), "object/box": np.array(boxes, np.float32)}
+    root.mkdir(parents=True, exist_ok=True)
+    sha = write_shard(root / "shard-00000.h5", arrays, {"rig": rig.to_json(), "scene": {}, "generator": {}})
+    split = ["train"] * (n_samples - 2) + ["test"] * 2
+    write_manifest(root, [{"file": "shard-00000.h5", "num_samples": n_samples, "sha256": sha}],
+                   config_hash="test", split=split, extra={"expected_shards": [0]})
+    return root
+
+
+def test_stage2_dataset_coarse_cloud_lies_on_the_box(tmp_path):
+    from rimr.dataset.stage2 import Stage2Dataset
+    ds = Stage2Dataset(write_box_dataset(tmp_path / "d"), split="train", n_points=128, seed=0)
+    item = ds[0]
+    assert item["coarse"].shape == (128, 3) and item["gt"].shape == (200, 3)
+    # the union of the four views back-projects onto the box surface: distance of each coarse point to
+    # the box (signed-distance magnitude in the box frame) is within the pixel footprint, ~0.19 m at 5 m
+    box, p = item["box"].numpy(), item["coarse"].numpy().astype(float)
+    c, s = np.cos(box[6]), np.sin(box[6])
+    q = np.abs(p @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])) - box[3:6] / 2  # p in the box frame
+    dist = np.abs(np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0))
+    assert np.median(dist) < 0.05 and dist.max() < 0.19
+
+
+def test_cli_train_predict_evaluate_end_to_end(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from rimr.cli.main import cli
+    from rimr.models.pointcloud_io import read_ply
+    data = write_box_dataset(tmp_path / "data")
+    runner = CliRunner()
+    tiny = [a for s in TINY + ["train.log_every=2"] for a in ("--set", s)]
+    ckpts = []
+    for variant in ("3drimr", "fold"):
+        run = tmp_path / variant
+        res = runner.invoke(cli, ["train", "stage2", "--variant", variant, "--data", str(data), "--out", str(run),
+                                  "--config", "cpu", "--max-steps", "2", *tiny], catch_exceptions=False)
+        assert res.exit_code == 0, res.output
+        assert "done at step 2" in res.output and (run / "log.csv").is_file()
+        ckpts.append(str(run / "checkpoint.pt"))
+    # resume continues to step 3 with the stored configuration
+    res = runner.invoke(cli, ["train", "stage2", "--variant", "fold", "--data", str(data), "--out",
+                              str(tmp_path / "fold"), "--resume", "--max-steps", "3"], catch_exceptions=False)
+    assert res.exit_code == 0 and "done at step 3" in res.output, res.output
+    res = runner.invoke(cli, ["predict", "stage2", "--checkpoint", ckpts[0], "--data", str(data),
+                              "--out", str(tmp_path / "pred")], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    plys = sorted((tmp_path / "pred").glob("*.ply"))
+    assert len(plys) == 2 and read_ply(plys[0])[0].shape == (64, 3)
+    res = runner.invoke(cli, ["evaluate", "stage2", "--checkpoint", *ckpts, "--data", str(data),
+                              "--out", str(tmp_path / "eval")], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    for name in ("3drimr", "fold", "coarse_input"):
+        m = metrics[name]
+        assert m["count"] == 2 and m["chamfer_m"]["mean"] > 0 and "std" in m["chamfer_m"]
+        assert set(m["iou"]) == {"0.05", "0.1", "0.2"} and set(m["fscore"]) == {"0.02", "0.05", "0.1"}
+    assert "| coarse_input |" in res.output and "3DRIMR cars" in res.output
