@@ -31,6 +31,10 @@ from .sim_captures import export_captures_command, import_captures_command  # no
 cli.add_command(import_captures_command)
 cli.add_command(export_captures_command)
 
+from .sim_targets import targets_command  # noqa: E402
+
+cli.add_command(targets_command)
+
 
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr-sim", argv)
