@@ -1,0 +1,147 @@
+"""rimr-sim generate / merge / inspect / preview: make, join, check and look at datasets."""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from rimr.simulator.errors import RimrError
+
+
+class _Progress:
+    """tqdm on stderr with rate and ETA; plain lines when stderr is not a terminal."""
+
+    def __init__(self, total: int, desc: str):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, desc=desc, unit="sample", file=sys.stderr, dynamic_ncols=True,
+                        mininterval=1.0, disable=None if sys.stderr.isatty() else True)
+        self.plain = not sys.stderr.isatty()
+        self.total, self.done, self.t0, self.last = total, 0, time.monotonic(), 0.0
+
+    def __call__(self, n: int) -> None:
+        self.bar.update(n)
+        self.done += n
+        now = time.monotonic()
+        if self.plain and (now - self.last > 10.0 or self.done == self.total):
+            rate = self.done / max(now - self.t0, 1e-9)
+            eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+            click.echo(f"rimr-sim: {self.done}/{self.total} samples, {rate:.2f} samples/s, "
+                       f"ETA {eta:.0f} s", err=True)
+            self.last = now
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+@click.command("generate")
+@click.option("--meshes", "meshes", multiple=True, type=click.Path(path_type=Path),
+              help="Mesh files or folders (a folder's meshes.toml lists its meshes); repeatable.")
+@click.argument("more_meshes", nargs=-1, type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Dataset folder to write.")
+@click.option("--orientations", type=int, default=None,
+              help="Poses per mesh [default: 8; 500 with --split paper].")
+@click.option("--views", type=int, default=None, help="Radar+camera views per sample [default: the rig's].")
+@click.option("--rig", default="3drimr-2snap", show_default=True, help="Rig preset or TOML file.")
+@click.option("--scenario", default="cars", show_default=True, help="Scenario preset or TOML file.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
+@click.option("--shard-size", type=int, default=32, show_default=True, help="Samples per shard.")
+@click.option("--quality", type=click.Choice(["draft", "default", "high"]), default="default",
+              show_default=True, help="Ray density and bounces.")
+@click.option("--num-shards", type=int, default=1, show_default=True,
+              help="Split the run into K parts (e.g. one per machine) ...")
+@click.option("--shard-index", type=int, default=0, show_default=True, help="... and make part I.")
+@click.option("--split", "split_preset", type=click.Choice(["paper"]), default=None,
+              help="Train/test split preset: paper = 300 train + 200 test orientations per mesh.")
+@click.option("--test-fraction", type=float, default=0.2, show_default=True,
+              help="Share of orientations in the test split (without --split).")
+@click.option("--cache-cubes", is_flag=True, help="Also store radar cubes (float16, about 2 MB per view).")
+@click.option("--sar-reference", is_flag=True,
+              help="Also store the full-scale 3drimr-sar IF as radar_sar/* (about 3 MB per view).")
+@click.option("--gt-points", type=int, default=4096, show_default=True, help="GT surface points per sample.")
+@click.option("--category", default=None, help="Override the category of every mesh.")
+@click.option("--scale-to-m", type=float, default=None, help="Override the file-unit-to-metre scale.")
+@click.option("--up", default=None, help="Override the up axis of the mesh files (x, -y, ...).")
+@click.option("--forward", default=None, help="Override the forward (length) axis of the mesh files.")
+def generate_command(meshes, more_meshes, out, orientations, views, rig, scenario, seed, workers, shard_size,
+                     quality, num_shards, shard_index, split_preset, test_fraction, cache_cubes, sar_reference,
+                     gt_points, category, scale_to_m, up, forward) -> None:
+    """Simulate a dataset: radar IF, depth images and GT clouds for every mesh and orientation.
+
+    Rerunning the same command resumes; a folder made with other settings is refused.
+    """
+    from rimr.simulator.generate import build_config, plan_run, run_plan
+
+    paths = list(meshes) + list(more_meshes)
+    if not paths:
+        raise click.UsageError("give at least one mesh file or folder with --meshes")
+    config = build_config(paths, orientations=orientations, views=views, rig=rig, scenario=scenario,
+                          seed=seed, quality=quality, shard_size=shard_size, split=split_preset,
+                          test_fraction=None if split_preset else test_fraction, cache_cubes=cache_cubes,
+                          sar_reference=sar_reference, gt_points=gt_points,
+                          mesh_overrides={"category": category, "scale_to_m": scale_to_m, "up": up,
+                                          "forward": forward})
+    plan = plan_run(config, out, num_shards=num_shards, shard_index=shard_index)
+    n_views = config.rig.views.count
+    click.echo(f"rimr-sim: {len(config.meshes)} meshes x {config.orientations} orientations x {n_views} views "
+               f"= {config.num_samples} samples in {config.num_shards} shards (config {config.config_hash[:12]})",
+               err=True)
+    if plan.done:
+        click.echo(f"rimr-sim: resuming, {len(plan.done)} of {len(plan.shards)} shards already done", err=True)
+    bar = _Progress(plan.samples_todo, "generate")
+    t0 = time.monotonic()
+    try:
+        written = run_plan(plan, workers=workers, progress=bar)
+    finally:
+        bar.close()
+    dt = time.monotonic() - t0
+    n = sum(len(config.shard_range(int(p.stem.split("-")[1]))) for p in written)
+    rate = f", {n / dt:.2f} samples/s" if n and dt > 0 else ""
+    click.echo(f"rimr-sim: wrote {len(written)} shards ({n} samples) to {out} in {dt:.1f} s{rate}", err=True)
+
+
+@click.command("merge")
+@click.argument("parts", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="Merged dataset folder (may be one of the parts).")
+def merge_command(parts, out) -> None:
+    """Join the parts of a run split with --num-shards into one dataset (manifest.json)."""
+    from rimr.simulator.generate import merge_datasets
+
+    data = merge_datasets(parts, out)
+    done = {e["index"] for e in data["shards"]}
+    missing = sorted(set(data.get("expected_shards", [])) - done)
+    click.echo(f"merged {len(done)} shards, {data['num_samples']} samples into {out}")
+    if missing:
+        click.echo(f"still missing {len(missing)} shards: {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+        sys.exit(1)
+
+
+@click.command("inspect")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--quick", is_flag=True, help="Skip the sha256 of every shard.")
+def inspect_command(dataset, quick) -> None:
+    """Summarise and validate a dataset; exits non-zero on a missing or corrupt shard."""
+    from rimr.dataset.preview import describe
+
+    click.echo(describe(dataset, verify="quick" if quick else "checksum"))
+
+
+@click.command("preview")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--sample", "index", type=int, default=0, show_default=True, help="Sample index.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG file to write.")
+def preview_command(dataset, index, out) -> None:
+    """One picture of a sample: rig layout, radar cubes, depth images, GT and back-projected clouds."""
+    from rimr.dataset.preview import preview
+
+    if out.suffix.lower() != ".png":
+        raise RimrError(f"{out}: --out must be a .png file")
+    preview(dataset, index, out)
+    click.echo(f"wrote {out}")
+
+
+COMMANDS = (generate_command, merge_command, inspect_command, preview_command)

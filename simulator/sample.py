@@ -1,0 +1,120 @@
+"""One dataset sample: the scene of (mesh, orientation, seed), and per view paths -> IF, depth; GT.
+
+`make_sample_fn(config)` returns g -> per-sample arrays (shard keys without the sample axis). It is
+built once per worker process (meshes load lazily and stay cached). Every random draw comes from the
+sample seed (`generate.sample_seed`): the scene (yaw jitter, speckle, clutter), the ray jitter of each
+view, the receiver noise of each view and the GT surface samples each get their own child stream of
+`np.random.SeedSequence(seed)`, so a sample is reproducible from (config, seed) alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any, Callable
+
+import numpy as np
+
+from .generate import GenerateConfig, sample_seed
+
+log = logging.getLogger(__name__)
+
+#: child streams of a sample's SeedSequence
+_SCENE, _TRACE, _NOISE, _GT, _NOISE_SAR = range(5)
+
+
+def orientation_step(orientation: int, orientations: int, yaw_step_deg: float) -> int:
+    """The scenario's yaw step for orientation index o of N: N < steps spreads the N orientations
+    evenly over the full turn (so a small dataset still sees every side), otherwise o mod steps."""
+    steps = max(1, int(round(360.0 / yaw_step_deg)))
+    if orientations < steps:
+        return (orientation * steps) // orientations
+    return orientation % steps
+
+
+def _seed_int(seq: np.random.SeedSequence) -> int:
+    return int(seq.generate_state(2, np.uint32).astype(np.uint64) @ np.array([1, 2 ** 32], np.uint64))
+
+
+def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
+    """The per-sample simulation for `config` (g -> arrays); see the module docstring."""
+    from rimr.dataset import processing
+
+    from . import camera, meshio
+    from .backends import get_backend
+    from .scenarios import ScenarioConfig, build_scene
+    from .signal import add_thermal_noise, synthesize_if, thermal_noise_power_w
+    from .tracer import TraceSettings, trace_paths
+
+    rig = config.rig
+    sar_rig = config.sar_rig
+    scenario = ScenarioConfig(**config.scenario)
+    settings = TraceSettings(**config.trace)
+    poses = rig.views.poses()  # V 4 4
+    chash = config.config_hash
+    assets: dict[int, meshio.MeshAsset] = {}
+    backend = get_backend("embree")
+    static = {
+        "radar/antennas": rig.virtual_positions_m.astype(np.float32),
+        "radar/tx": rig.tx_positions_m.astype(np.float32),
+        "radar/rx": rig.rx_positions_m.astype(np.float32),
+        "camera/intrinsics": rig.camera.intrinsics.astype(np.float32),
+    }
+    if sar_rig is not None:
+        static.update({"radar_sar/antennas": sar_rig.virtual_positions_m.astype(np.float32),
+                       "radar_sar/tx": sar_rig.tx_positions_m.astype(np.float32),
+                       "radar_sar/rx": sar_rig.rx_positions_m.astype(np.float32)})
+    trace_info = {k: v for k, v in dataclasses.asdict(settings).items() if k != "seed"}
+    scene_attr = {"scenario": config.scenario, "trace": trace_info, "quality": config.quality,
+                  "noise": {"model": "thermal", "power_w": thermal_noise_power_w(rig)},
+                  "gt_points": config.gt_points, "backend": "embree"}
+
+    def asset(m: int) -> meshio.MeshAsset:
+        if m not in assets:
+            e = config.meshes[m]
+            assets[m] = meshio.load_mesh(e.path, name=e.name, **e.hints)
+        return assets[m]
+
+    def simulate(g: int) -> dict[str, Any]:
+        m, o = config.sample(g)
+        seed = sample_seed(chash, g)
+        seq = np.random.SeedSequence(seed)
+        s_scene, s_trace, s_noise, s_gt, s_noise_sar = seq.spawn(5)
+        obj_asset = asset(m)
+        k = orientation_step(o, config.orientations, scenario.yaw_step_deg)
+        scene, _ = build_scene(scenario, obj_asset, _seed_int(s_scene), rig, orientation=k)
+        target = scene.by_id(scene.target_ids[0])
+        caster = backend.build(scene)
+        depth_caster = camera.depth_caster(scene, "embree")
+        noise_rng = np.random.default_rng(s_noise)
+        noise_sar_rng = np.random.default_rng(s_noise_sar)
+        view_seeds = [_seed_int(s) for s in s_trace.spawn(len(poses))]
+        sig, depth, cubes, sig_sar = [], [], [], []
+        for v, pose in enumerate(poses):
+            paths = trace_paths(scene, rig, pose, dataclasses.replace(settings, seed=view_seeds[v]), backend=caster)
+            x = add_thermal_noise(synthesize_if(paths, rig), rig, noise_rng)  # A N complex64
+            sig.append(x)
+            if config.cache_cubes:
+                cubes.append(processing.radar_cube(x, rig).astype(np.float16))
+            if sar_rig is not None:
+                sig_sar.append(add_thermal_noise(synthesize_if(paths, sar_rig), sar_rig, noise_sar_rng))
+            depth.append(camera.render_depth(scene, rig, pose, backend=depth_caster))
+        out: dict[str, Any] = dict(static)
+        out.update({
+            "radar/if": np.stack(sig).astype(np.complex64),
+            "camera/depth": np.stack(depth).astype(np.float32),
+            "pose/sensor_to_world": poses.astype(np.float32),
+            "object/points": camera.object_points(target, config.gt_points, np.random.default_rng(s_gt)),
+            "object/to_world": target.pose.astype(np.float32),
+            "object/box": camera.object_box(target),
+            "object/mesh": np.array(obj_asset.name, dtype=object),
+            "object/category": np.array(obj_asset.category, dtype=object),
+            "sample/seed": np.int64(seed),
+            "scene": scene_attr,
+        })
+        if cubes:
+            out["radar/cube"] = np.stack(cubes)
+        if sig_sar:
+            out["radar_sar/if"] = np.stack(sig_sar).astype(np.complex64)
+        return out
+
+    return simulate
