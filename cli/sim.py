@@ -35,6 +35,11 @@ from .sim_targets import targets_command  # noqa: E402
 
 cli.add_command(targets_command)
 
+from .sim_generate import COMMANDS as _generate_commands  # noqa: E402
+
+for _command in _generate_commands:
+    cli.add_command(_command)
+
 
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr-sim", argv)
