@@ -18,7 +18,9 @@ mean is subtracted. Prediction and ground truth go through the same mapping, so 
 structure (edges, shape outline, depth gradients), not absolute grey levels.
 
 The loss is the mean over the chosen layers of the mean absolute difference of their activations
-(pix2pixHD-style feature matching). Backbones: `vgg19` (the above), `off` (the loss is 0 and no
+(pix2pixHD-style feature matching), divided by 255 so that it is on the scale of an image in [0, 1]
+like the L1 term (the Caffe weights see 0..255 inputs, so their activations are ~255x those of a
+[0, 1]-input network; without this the paper's weight 20 would let it swamp the 1000 x L1 term). Backbones: `vgg19` (the above), `off` (the loss is 0 and no
 weights are read).
 """
 from __future__ import annotations
@@ -147,7 +149,7 @@ class PerceptualLoss(nn.Module):
         feats = self.net(depth_to_vgg_input(torch.cat([pred, target], 0)))
         n = pred.shape[0]
         terms = [(f[:n] - f[n:].detach()).abs().mean() for f in feats]
-        return torch.stack(terms).mean()
+        return torch.stack(terms).mean() / 255.0
 
 
 def _vgg19(layers: tuple[str, ...]) -> nn.Module:
