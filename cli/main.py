@@ -30,6 +30,12 @@ def evaluate() -> None:
 from .stage2 import evaluate_command as stage2_evaluate, predict_command as stage2_predict  # noqa: E402
 from .stage2 import train_command as stage2_train  # noqa: E402
 
+from .stage1 import evaluate_command as stage1_evaluate, predict_command as stage1_predict  # noqa: E402
+from .stage1 import train_command as stage1_train  # noqa: E402
+
+train.add_command(stage1_train)
+predict.add_command(stage1_predict)
+evaluate.add_command(stage1_evaluate)
 train.add_command(stage2_train)
 predict.add_command(stage2_predict)
 evaluate.add_command(stage2_evaluate)
