@@ -1,0 +1,200 @@
+"""The generic trainer on a toy task: steps, determinism, checkpoints, resume, schedule, configs, logs."""
+import csv
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+
+from rimr.models.config import (Config, ConfigError, OptimConfig, TrainConfig, load_config, parse_override,
+                                register_task_config)
+from rimr.models.trainer import Trainer, load_checkpoint
+from rimr.simulator.errors import RimrError
+
+
+@dataclass(frozen=True)
+class ToyConfig:
+    width: int = 8
+    use_d: bool = True
+
+
+register_task_config("toy", ToyConfig)
+
+
+class ToyData(Dataset):
+    """y = A x with a fixed A: the generator has something to learn."""
+
+    def __init__(self, n=12):
+        g = torch.Generator().manual_seed(123)
+        self.x = torch.randn(n, 4, generator=g)
+        self.y = self.x @ torch.randn(4, 3, generator=g)
+
+    def __len__(self):
+        return len(self.x)
+
+    def __getitem__(self, i):
+        return {"x": self.x[i], "y": self.y[i], "index": i}
+
+
+class ToyTask:
+    def __init__(self, config, info):
+        self.cfg = config.task
+        self.seen = []
+
+    def build_networks(self):
+        G = nn.Sequential(nn.Linear(4, self.cfg.width), nn.BatchNorm1d(self.cfg.width), nn.ReLU(),
+                          nn.Linear(self.cfg.width, 3))
+        nets = {"G": G}
+        if self.cfg.use_d:
+            nets["D"] = nn.Sequential(nn.Linear(7, self.cfg.width), nn.LeakyReLU(0.2), nn.Linear(self.cfg.width, 1))
+        return nets
+
+    def set_input(self, batch, device):
+        self.x, self.y = batch["x"].to(device), batch["y"].to(device)
+        self.seen.extend(int(i) for i in batch["index"])
+
+    def forward(self, G):
+        self.fake = G(self.x)
+
+    def d_losses(self, D):
+        real = D(torch.cat([self.x, self.y], 1))
+        fake = D(torch.cat([self.x, self.fake.detach()], 1))
+        return {"D_real": 0.5 * ((real - 1) ** 2).mean(), "D_fake": 0.5 * (fake ** 2).mean()}
+
+    def g_losses(self, D):
+        out = {"G_l1": 10 * (self.fake - self.y).abs().mean()}
+        if D is not None:
+            out["G_gan"] = ((D(torch.cat([self.x, self.fake], 1)) - 1) ** 2).mean()
+        return out
+
+    def snapshot(self):
+        return np.full((4, 6, 3), 128, np.uint8)
+
+
+def toy_config(**train):
+    base = dict(device="cpu", num_workers=0, log_every=1, image_every=2, checkpoint_every=3, seed=7)
+    base.update(train)
+    return Config("toy", ToyConfig(), OptimConfig(lr=1e-2, batch_size=4, epochs=4, decay_epochs=2),
+                  TrainConfig(**base))
+
+
+def params(trainer):
+    return {f"{n}.{k}": v.detach().clone() for n, net in trainer.bare.items() for k, v in net.state_dict().items()}
+
+
+def test_one_step_is_finite_and_changes_parameters(tmp_path):
+    tr = Trainer(toy_config(), ToyData(), tmp_path, ToyTask)
+    before = params(tr)
+    out = tr.train_step(next(iter(tr._loader(0, 0))))
+    assert set(out) == {"D_real", "D_fake", "D_total", "G_l1", "G_gan", "G_total"}
+    assert all(np.isfinite(v) for v in out.values())
+    after = params(tr)
+    for name in ("G.0.weight", "G.3.weight", "D.0.weight", "D.2.weight"):
+        assert not torch.equal(before[name], after[name]), name
+    # D is trainable again after the G step, and G's step left no gradient in D
+    assert all(p.requires_grad for p in tr.bare["D"].parameters())
+
+
+def test_same_seed_same_result_other_seed_differs(tmp_path):
+    runs = []
+    for k, seed in enumerate((7, 7, 8)):
+        tr = Trainer(toy_config(seed=seed), ToyData(), tmp_path / str(k), ToyTask)
+        tr.fit(max_steps=4)
+        runs.append(params(tr))
+    assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
+    assert not all(torch.equal(runs[0][k], runs[2][k]) for k in runs[0])
+
+
+def test_resume_continues_identically(tmp_path):
+    full = Trainer(toy_config(), ToyData(), tmp_path / "full", ToyTask)
+    full.fit(max_steps=8)  # 3 steps per epoch: crosses two epoch boundaries
+    part = Trainer(toy_config(), ToyData(), tmp_path / "part", ToyTask)
+    part.fit(max_steps=4)  # stops in the middle of epoch 1
+    resumed = Trainer(toy_config(), ToyData(), tmp_path / "part", ToyTask)
+    resumed.resume()
+    assert resumed.step == 4
+    resumed.fit(max_steps=8)
+    a, b = params(full), params(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    for k in full.optimizers:
+        sa, sb = full.optimizers[k].state_dict(), resumed.optimizers[k].state_dict()
+        assert all(torch.equal(sa["state"][i]["exp_avg"], sb["state"][i]["exp_avg"]) for i in sa["state"])
+    # the resumed run saw exactly the batches the uninterrupted one saw after step 4
+    assert part.task.seen + resumed.task.seen == full.task.seen
+
+
+def test_checkpoint_round_trip_and_contents(tmp_path):
+    tr = Trainer(toy_config(), ToyData(), tmp_path, ToyTask, data_info={"size": 3}, rig_json='{"name": "r"}')
+    tr.fit(max_steps=3)
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert ckpt["step"] == 3 and ckpt["epoch"] == 1 and ckpt["stage"] == "toy"
+    assert ckpt["rig"] == '{"name": "r"}' and ckpt["data_info"] == {"size": 3}
+    assert Config.from_dict(ckpt["config"]) == Config.from_dict(tr.config.to_dict())
+    assert set(ckpt["models"]) == {"G", "D"} and set(ckpt["optimizers"]) == {"G", "D"}
+    other = Trainer(toy_config(seed=99), ToyData(), tmp_path / "o", ToyTask)
+    other.load_state_dict(ckpt)
+    assert all(torch.equal(params(tr)[k], params(other)[k]) for k in params(tr))
+
+
+def test_bad_checkpoints_are_refused(tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(RimrError, match="junk.pt"):
+        load_checkpoint(tmp_path / "junk.pt")
+    torch.save({"hello": 1}, tmp_path / "dict.pt")
+    with pytest.raises(RimrError, match="not a rimr checkpoint"):
+        load_checkpoint(tmp_path / "dict.pt")
+    with pytest.raises(RimrError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_task_without_discriminator_and_logs(tmp_path):
+    cfg = Config("toy", ToyConfig(use_d=False), OptimConfig(lr=1e-2, batch_size=4, epochs=2, decay_epochs=0),
+                 toy_config().train)
+    records = []
+    tr = Trainer(cfg, ToyData(), tmp_path, ToyTask, on_log=records.append)
+    tr.fit(max_steps=1)
+    last = tr.fit()  # the rest of the 2 epochs = 6 steps
+    assert tr.step == 6 and set(last) == {"G_l1", "G_total"} and np.isfinite(last["G_total"])
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert records[-1]["eta_s"] == 0.0 and records[-1]["it_per_s"] > 0
+    assert sorted(p.name for p in (tmp_path / "images").iterdir()) == ["step-0000002.png", "step-0000004.png",
+                                                                        "step-0000006.png"]
+    assert any((tmp_path / "tb").iterdir())
+
+
+def test_learning_rate_schedule():
+    o = OptimConfig(lr=1.0, epochs=4, decay_epochs=2)
+    assert [o.lr_factor(e) for e in range(4)] == pytest.approx([1.0, 1.0, 2 / 3, 1 / 3])
+    assert OptimConfig(epochs=200, decay_epochs=100).lr_factor(99) == 1.0
+    assert OptimConfig(epochs=200, decay_epochs=100).lr_factor(199) == pytest.approx(1 / 101)
+
+
+def test_dataset_smaller_than_a_batch_is_refused(tmp_path):
+    with pytest.raises(RimrError, match="fewer than one batch"):
+        Trainer(toy_config(), ToyData(n=3), tmp_path, ToyTask)
+
+
+def test_presets_overrides_and_errors(tmp_path):
+    cfg = load_config("paper", ["optim.lr=1e-3", "task.output_size=[64, 64]", "train.device=cpu"], stage="stage1")
+    assert cfg.optim.lr == 1e-3 and cfg.task.output_size == (64, 64) and cfg.train.device == "cpu"
+    assert load_config("stage1-cpu").task.cube_pool == (2, 2, 2)
+    assert load_config("paper", stage="stage1").task.l1_weight == 1000.0
+    assert parse_override("train.amp=off") == ("train.amp", "off")
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_config("paper", ["optim.learning_rate=1"], stage="stage1")
+    with pytest.raises(ConfigError, match="optim.lr must be a positive number"):
+        load_config("paper", ["optim.lr=-1"], stage="stage1")
+    with pytest.raises(ConfigError, match="must be an integer"):
+        load_config("paper", ["optim.batch_size=2.5"], stage="stage1")
+    with pytest.raises(ConfigError, match="no such file or preset"):
+        load_config("nope", stage="stage1")
+    f = tmp_path / "mine.toml"
+    f.write_text('base = "stage1-cpu"\nstage = "stage1"\n[optim]\nepochs = 3\ndecay_epochs = 1\n')
+    mine = load_config(f)
+    assert mine.optim.epochs == 3 and mine.task.cube_pool == (2, 2, 2)
+    f.write_text('stage = "stage1"\n[task]\nencoder_channels = [1, 2]\n')
+    with pytest.raises(ConfigError, match="6 layers"):
+        load_config(f)
