@@ -6,9 +6,13 @@ for torch tensors and agrees with these within float32 tolerance.
 Cube axes (DESIGN.md section 3): [..., azimuth, elevation, range]. Angle bins are direction cosines:
 azimuth bin i holds u = x / r = sin(az) cos(el) (equal to sin(az) at zero elevation), elevation bin j
 holds v = -y / r = sin(el); both grow with the index (to the right, upward). The virtual array sits on
-a grid of pitch g = `rig.array.grid_unit_wavelengths` in the (tx + rx) sum coarray, so an element in
-cell m sees the phase -2 pi g m u; the angle transform sums exp(+2 pi j m k / M), giving bin centres
-u_k = (k - M/2) / (M g) after fftshift. Range bin k is at k c fs / (2 S K) for a K-point range FFT.
+a grid of pitch g = `rig.array.grid_unit_wavelengths` (wavelengths at the start frequency f0) in the
+(tx + rx) sum coarray. After the range FFT, the phase of a range peak is the phase at the centre of the
+(symmetric) window, where the instantaneous frequency is f_c = f0 + S (N - 1) / (2 fs), so an element
+in cell m sees the phase -2 pi g (f_c / f0) m u. The angle transform sums exp(+2 pi j m k / M), giving
+bin centres u_k = (k - M/2) / (M g) * f0 / f_c after fftshift (3 % finer than at f0 for the default
+chirp: ignoring this shifts a target at 30 degrees by half a SAR beamwidth). Range bin k is at
+k c fs / (2 S K) for a K-point range FFT.
 
 Normalisation: the range window is scaled to unit sum and the angle sum is divided by the number of
 occupied grid cells, so a single point target of IF amplitude |a| peaks at about |a| in the cube.
@@ -50,18 +54,27 @@ def range_axis_m(rig: Rig, n_fft: int | None = None) -> np.ndarray:
     return np.arange(k) * SPEED_OF_LIGHT_M_PER_S * c.sample_rate_hz / (2.0 * c.slope_hz_per_s * k)
 
 
-def _sines(bins: int, grid_unit: float) -> np.ndarray:
-    return (np.arange(bins) - bins // 2) / (bins * grid_unit)
+def effective_carrier_hz(rig: Rig) -> float:
+    """Instantaneous frequency at the centre of the sampled sweep, f0 + S (N - 1) / (2 fs) [Hz]."""
+    c = rig.chirp
+    return c.start_freq_hz + c.slope_hz_per_s * (c.num_samples - 1) / (2.0 * c.sample_rate_hz)
+
+
+def _sine_step(bins: int, rig: Rig) -> float:
+    """Direction-cosine step of one angle bin."""
+    return rig.chirp.start_freq_hz / effective_carrier_hz(rig) / (bins * rig.array.grid_unit_wavelengths)
 
 
 def azimuth_sines(rig: Rig) -> np.ndarray:
     """Azimuth-bin centres [az_bins] as the direction cosine u = sin(az) cos(el)."""
-    return _sines(rig.cube.azimuth_bins, rig.array.grid_unit_wavelengths)
+    m = rig.cube.azimuth_bins
+    return (np.arange(m) - m // 2) * _sine_step(m, rig)
 
 
 def elevation_sines(rig: Rig) -> np.ndarray:
     """Elevation-bin centres [el_bins] as sin(el)."""
-    return _sines(rig.cube.elevation_bins, rig.array.grid_unit_wavelengths)
+    m = rig.cube.elevation_bins
+    return (np.arange(m) - m // 2) * _sine_step(m, rig)
 
 
 def grid_cells(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,9 +129,9 @@ def cartesian_sample_indices(rig: Rig) -> np.ndarray:
     x, h, d = cartesian_voxel_centres(rig)
     xx, hh, dd = np.meshgrid(x, h, d, indexing="ij")  # X H D
     r = np.sqrt(xx * xx + hh * hh + dd * dd)
-    spec, g = rig.cube, rig.array.grid_unit_wavelengths
-    i_az = xx / r * spec.azimuth_bins * g + spec.azimuth_bins // 2
-    i_el = hh / r * spec.elevation_bins * g + spec.elevation_bins // 2
+    spec = rig.cube
+    i_az = xx / r / _sine_step(spec.azimuth_bins, rig) + spec.azimuth_bins // 2
+    i_el = hh / r / _sine_step(spec.elevation_bins, rig) + spec.elevation_bins // 2
     i_r = r / range_axis_m(rig)[1]
     return np.stack([i_az, i_el, i_r])
 
@@ -140,9 +153,9 @@ def cartesian_cube(cube: np.ndarray, rig: Rig) -> np.ndarray:
 
 def cell_to_sensor(i_az, i_el, i_r, rig: Rig) -> np.ndarray:
     """(fractional) cube indices -> sensor-frame points [..., 3]; NaN outside the visible region."""
-    spec, g = rig.cube, rig.array.grid_unit_wavelengths
-    u = (np.asarray(i_az, np.float64) - spec.azimuth_bins // 2) / (spec.azimuth_bins * g)
-    v = (np.asarray(i_el, np.float64) - spec.elevation_bins // 2) / (spec.elevation_bins * g)
+    spec = rig.cube
+    u = (np.asarray(i_az, np.float64) - spec.azimuth_bins // 2) * _sine_step(spec.azimuth_bins, rig)
+    v = (np.asarray(i_el, np.float64) - spec.elevation_bins // 2) * _sine_step(spec.elevation_bins, rig)
     r = np.asarray(i_r, np.float64) * range_axis_m(rig)[1]
     w2 = 1.0 - u * u - v * v
     w = np.where(w2 >= 0, np.sqrt(np.maximum(w2, 0.0)), np.nan)

@@ -125,9 +125,8 @@ def cfar_points(cube: torch.Tensor, rig: Rig, *, guard: tuple[int, int, int] = (
     rng_m = range_axis_m(rig, mag.shape[-1], mag.device)
     hit &= (rng_m >= min_range_m)[None, None, :]
     i_az, i_el, i_r = torch.nonzero(hit, as_tuple=True)
-    spec, g = rig.cube, rig.array.grid_unit_wavelengths
-    u = (i_az.float() - spec.azimuth_bins // 2) / (spec.azimuth_bins * g)
-    v = (i_el.float() - spec.elevation_bins // 2) / (spec.elevation_bins * g)
+    u = azimuth_sines(rig, mag.device)[i_az]
+    v = elevation_sines(rig, mag.device)[i_el]
     r = rng_m[i_r]
     w2 = 1.0 - u * u - v * v
     ok = w2 >= 0
