@@ -1,0 +1,222 @@
+"""Stage 1: network shapes at both presets, orientation and skip map, one training step, seeds,
+the classical baseline on a point target, and train -> predict -> evaluate through the real CLI."""
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import Dataset
+
+from rimr.cli.main import cli
+from rimr.dataset import processing
+from rimr.dataset.shards import open_dataset, write_manifest, write_shard
+from rimr.models.classical import classical_depth
+from rimr.models.config import load_config
+from rimr.models.stage1 import Stage1Task, build_task, orient_cube, skip_map
+from rimr.models.trainer import Trainer
+from rimr.simulator.geometry import spherical_to_sensor
+from rimr.simulator.rig import load_rig
+from rimr.simulator.signal import synthesize_if
+from rimr.simulator.targets import PointTarget, point_targets
+
+PAPER_INFO = {"cube_shape": [64, 64, 256], "image_size": [256, 256]}
+
+
+class TinyStage1(Dataset):
+    """The Stage-1 item dict with random cubes and a rectangle of depth."""
+
+    def __init__(self, n=8, image=(256, 256)):
+        self.n, self.image = n, image
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        g = torch.Generator().manual_seed(i)
+        depth = torch.zeros(self.image)
+        h, w = self.image
+        depth[h // 3: h // 2, w // 4: 3 * w // 4] = 4.0 + torch.rand(1, generator=g)
+        return {"cube": torch.rand(64, 64, 256, generator=g), "depth": depth, "intrinsics": torch.eye(3),
+                "sensor_to_world": torch.eye(4), "box": torch.zeros(7), "index": i, "view": 0}
+
+
+def task_for(preset, info=PAPER_INFO, overrides=()):
+    cfg = load_config(preset, ["train.device=cpu", "train.num_workers=0", *overrides], stage="stage1")
+    task = Stage1Task(cfg, info)
+    return cfg, task, task.build_networks()
+
+
+def test_shapes_reduced_preset():
+    _, task, nets = task_for("cpu")
+    cube = task.prepare_cube(torch.rand(2, 64, 64, 256))
+    assert cube.shape == (2, 1, 32, 32, 128)
+    depth = nets["G"](cube).detach()
+    assert depth.shape == (2, 1, 64, 64) and float(depth.min()) >= 0 and float(depth.max()) <= 1
+    assert nets["D"](cube, depth).shape == (2,)
+
+
+def test_shapes_paper_preset_forward():
+    _, task, nets = task_for("paper", overrides=["task.perceptual_weight=0"])
+    with torch.no_grad():
+        cube = task.prepare_cube(torch.rand(1, 64, 64, 256))
+        nets["G"].eval(), nets["D"].eval()
+        depth = nets["G"](cube)
+        assert depth.shape == (1, 1, 256, 256)
+        assert nets["D"](cube, depth).shape == (1,)
+    # the decoder has 9 layers, the skip map enters after the 6th
+    G = nets["G"]
+    n_tconv = sum(isinstance(m, torch.nn.ConvTranspose2d) for m in G.modules())
+    n_conv3d = sum(isinstance(m, torch.nn.Conv3d) for m in G.encoder.modules())
+    n_disc2d = sum(isinstance(m, torch.nn.Conv2d) for m in nets["D"].depth.modules())
+    assert (n_tconv, n_conv3d, n_disc2d) == (9, 6, 9)
+    assert sum(isinstance(m, torch.nn.ConvTranspose2d) for m in G.head.modules()) == 6
+
+
+def test_output_size_follows_the_camera():
+    info = {"cube_shape": [64, 64, 256], "image_size": [96, 160]}
+    _, task, nets = task_for("cpu", info, ["task.output_size=[0, 0]"])
+    with torch.no_grad():
+        assert nets["G"].eval()(task.prepare_cube(torch.rand(1, 64, 64, 256))).shape == (1, 1, 96, 160)
+
+
+def test_orientation_and_skip_map():
+    cube = torch.zeros(1, 64, 64, 256)
+    cube[0, 10, 50, 100] = 1.0  # azimuth bin 10 (left), elevation bin 50 (up)
+    cube[0, 10, 50, 30] = 0.5
+    x = orient_cube(cube)
+    assert x.shape == (1, 1, 64, 64, 256) and x[0, 0, 63 - 50, 10, 100] == 1.0
+    s = skip_map(x, 8)
+    assert s.shape == (1, 8, 64, 64)
+    assert s[0, :3, 13, 10].tolist() == [1.0, 0.5, 0.0] and s[0, 0].sum() == 1.0
+    pooled = orient_cube(cube, (2, 2, 2))
+    assert pooled.shape == (1, 1, 32, 32, 128) and pooled[0, 0, 6, 5, 50] == 1.0
+
+
+def test_one_training_step_and_seed(tmp_path):
+    def run(seed, folder):
+        cfg = load_config("cpu", ["train.device=cpu", "train.num_workers=0", f"train.seed={seed}"], stage="stage1")
+        tr = Trainer(cfg, TinyStage1(4), tmp_path / folder, build_task, data_info=PAPER_INFO)
+        before = {k: [p.detach().clone() for p in n.parameters()] for k, n in tr.bare.items()}
+        out = tr.train_step(next(iter(tr._loader(0, 0))))
+        return tr, before, out
+
+    tr, before, out = run(0, "a")
+    assert set(out) == {"D_lsgan", "D_total", "G_l1", "G_gan", "G_perceptual", "G_total"}
+    assert all(math.isfinite(v) for v in out.values()) and out["G_perceptual"] > 0
+    for k, net in tr.bare.items():
+        changed = [not torch.equal(a, b) for a, b in zip(before[k], net.parameters())]
+        assert sum(changed) >= 0.9 * len(changed), k
+    tr2, _, out2 = run(0, "b")
+    assert out2 == out
+    assert all(torch.equal(a, b) for a, b in zip(tr.bare["G"].parameters(), tr2.bare["G"].parameters()))
+    _, _, out3 = run(1, "c")
+    assert out3 != out
+    grid = tr.task.snapshot()
+    assert grid.dtype == np.uint8 and grid.shape == (4 * 64, 3 * 64, 3)
+
+
+def _point_target_if(rig, target):
+    return synthesize_if(point_targets([target], rig), rig, method="direct").astype(np.complex64)
+
+
+def test_classical_baseline_finds_a_point_target():
+    rig = load_rig("3drimr-2snap", {"camera": {"width": 128, "height": 96}})
+    t = PointTarget(5.0, 10.0, 5.0, 1.0)
+    cube = processing.radar_cube(_point_target_if(rig, t), rig)
+    k = rig.camera.intrinsics
+    p = spherical_to_sensor(t.range_m, math.radians(t.azimuth_deg), math.radians(t.elevation_deg))
+    u, v = int(p[0] / p[2] * k[0, 0] + k[0, 2]), int(p[1] / p[2] * k[1, 1] + k[1, 2])
+    for method in ("cfar", "threshold"):
+        depth = classical_depth(cube, rig, k, 96, 128, method=method, threshold_db=10.0)
+        assert depth[v, u] == pytest.approx(p[2], abs=0.08), method  # 2 range bins, angle-cell centring
+        # one detection covers one angle cell: a few pixels, not the whole image
+        assert 0 < (depth > 0).sum() < 0.02 * depth.size
+
+
+# ------------------------------------------------------------------------------------ end to end
+def _write_tiny_dataset(root, n_samples=4, n_views=2):
+    rig = load_rig("3drimr-2snap", {"camera": {"width": 64, "height": 48}})
+    rng = np.random.default_rng(0)
+    k = rig.camera.intrinsics
+    sig = np.zeros((n_samples, n_views, rig.num_antennas, rig.chirp.num_samples), np.complex64)
+    depth = np.zeros((n_samples, n_views, 48, 64), np.float32)
+    for s in range(n_samples):
+        for v in range(n_views):
+            r, az = 4.0 + 0.5 * s, -10.0 + 8.0 * v
+            sig[s, v] = _point_target_if(rig, PointTarget(r, az, 0.0, 5.0))
+            p = spherical_to_sensor(r, math.radians(az), 0.0)
+            u = int(p[0] / p[2] * k[0, 0] + k[0, 2])
+            depth[s, v, 20:28, max(0, u - 6):u + 6] = p[2]
+    sig += (rng.normal(size=sig.shape) * 1e-7).astype(np.complex64)
+    poses = np.tile(rig.views.poses()[:n_views].astype(np.float32), (n_samples, 1, 1, 1))
+    arrays = {"radar/if": sig, "radar/antennas": rig.virtual_positions_m.astype(np.float32),
+              "radar/tx": rig.tx_positions_m.astype(np.float32), "radar/rx": rig.rx_positions_m.astype(np.float32),
+              "camera/depth": depth, "camera/intrinsics": k.astype(np.float32), "pose/sensor_to_world": poses,
+              "object/points": rng.random((n_samples, 32, 3), dtype=np.float32),
+              "object/to_world": np.tile(np.eye(4, dtype=np.float32), (n_samples, 1, 1)),
+              "object/box": rng.random((n_samples, 7), dtype=np.float32),
+              "object/mesh": np.array(["box"] * n_samples), "object/category": np.array(["sedan"] * n_samples),
+              "sample/seed": np.arange(n_samples, dtype=np.int64)}
+    attrs = {"rig": rig.to_json(), "scene": {"ground": False}, "generator": {"version": "test"}}
+    root.mkdir()
+    entries = []
+    for j in range(2):  # two shards of two samples each
+        part = {key: (val if val.ndim < 1 or key in ("radar/antennas", "radar/tx", "radar/rx", "camera/intrinsics")
+                      else val[2 * j:2 * j + 2]) for key, val in arrays.items()}
+        name = f"shard-{j:05d}.h5"
+        entries.append({"file": name, "num_samples": 2, "sha256": write_shard(root / name, part, attrs)})
+    write_manifest(root, entries, config_hash="tiny", split=["train", "train", "train", "test"])
+    return rig
+
+
+def _cli(args):
+    try:
+        cli.main(args=args, prog_name="rimr", standalone_mode=False)
+    except SystemExit as exc:  # pragma: no cover - a failure shows the message
+        assert exc.code == 0
+
+
+def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
+    data, run, pred, ev = tmp_path / "data", tmp_path / "run", tmp_path / "pred", tmp_path / "eval"
+    _write_tiny_dataset(data)
+    common = ["--data", str(data), "--config", "cpu", "--set", "train.num_workers=0", "--set", "optim.batch_size=2",
+              "--set", "task.output_size=[32, 32]", "--set", "train.log_every=1"]
+    _cli(["train", "stage1", *common, "--out", str(run), "--max-steps", "2"])
+    _cli(["train", "stage1", *common, "--out", str(run), "--max-steps", "4", "--resume"])
+    from rimr.models.trainer import load_checkpoint
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["step"] == 4 and ckpt["data_info"]["image_size"] == [48, 64]
+    assert json.loads(ckpt["rig"])["camera"]["width"] == 64
+    assert (run / "log.csv").read_text().count("\n") == 5  # header + 4 steps
+
+    _cli(["predict", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--out", str(pred),
+          "--workers", "0"])
+    out = open_dataset(pred)
+    assert len(out) == 4 and list(out.split) == ["train", "train", "train", "test"]
+    sample = out.read(3, ["camera/depth", "pose/sensor_to_world", "object/box"])
+    src = open_dataset(data).read(3, ["pose/sensor_to_world", "object/box"])
+    assert sample["camera/depth"].shape == (2, 48, 64)
+    assert np.array_equal(sample["object/box"], src["object/box"])
+    assert not out.has("radar/if")
+
+    capsys.readouterr()
+    _cli(["evaluate", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--split", "all",
+          "--out", str(ev), "--workers", "0"])
+    table = capsys.readouterr().out
+    assert "| classical (cfar) |" in table and "3DRIMR cars (paper)" in table
+    metrics = json.loads((ev / "metrics.json").read_text())
+    assert metrics["count"] == 8
+    for method in ("model", "classical"):
+        for key in ("ranging_error_m", "length_error_m", "width_error_m", "height_error_m",
+                    "orientation_error_deg", "fictitious_pct", "missed_pct"):
+            assert set(metrics[method][key]) == {"median", "mean"}
+        assert metrics[method]["count"] == 8
+
+
+def test_cli_refuses_bad_input(tmp_path):
+    from rimr.simulator.errors import RimrError
+    with pytest.raises(RimrError, match="manifest not found|dataset folder not found"):
+        _cli(["train", "stage1", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--config", "cpu"])
+    with pytest.raises(RimrError, match="checkpoint not found"):
+        _cli(["evaluate", "stage1", "--checkpoint", str(tmp_path / "x.pt"), "--data", str(tmp_path)])
