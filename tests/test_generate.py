@@ -1,0 +1,201 @@
+"""rimr-sim generate / merge / inspect / preview through the real command line and pipeline.
+
+A car-sized box (4.2 x 1.8 x 1.4 m, category sedan) at draft quality with a 32 x 24 camera keeps a
+sample near 0.1 s (free space) so every run below takes a second or two.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import trimesh
+
+from rimr.cli.sim import main
+from rimr.dataset.shards import open_dataset
+
+os.environ["RIMR_CODE_REVISION"] = "test"  # shard bytes must not depend on commits made meanwhile
+
+
+def run_cli(argv, capsys):
+    """Run rimr-sim in-process; returns (exit status, stdout, stderr)."""
+    capsys.readouterr()
+    try:
+        main([str(a) for a in argv])
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("assets")
+    trimesh.creation.box((4.2, 1.8, 1.4)).export(root / "box.obj")
+    (root / "meshes.toml").write_text('[boxcar]\nfile = "box.obj"\ncategory = "sedan"\n')
+    (root / "rig.toml").write_text('base = "3drimr-2snap"\n[camera]\nwidth = 32\nheight = 24\n')
+    return root
+
+
+def gen_args(assets, out, *extra, orientations=6, scenario="free-space"):
+    return ["generate", "--meshes", assets, "--out", out, "--orientations", orientations, "--quality", "draft",
+            "--shard-size", 2, "--rig", assets / "rig.toml", "--scenario", scenario, "--test-fraction", 0.5,
+            *extra]
+
+
+def shard_bytes(folder):
+    return {p.name: p.read_bytes() for p in sorted(Path(folder).glob("shard-*.h5"))}
+
+
+@pytest.fixture(scope="module")
+def reference(assets, tmp_path_factory):
+    """An uninterrupted single-worker run: 6 samples in 3 shards."""
+    out = tmp_path_factory.mktemp("ref") / "data"
+    main_args = gen_args(assets, out)
+    try:
+        main([str(a) for a in main_args])
+    except SystemExit as exc:
+        assert exc.code in (0, None)
+    return out
+
+
+def test_reference_dataset_contents(reference):
+    ds = open_dataset(reference)
+    assert len(ds) == 6 and len(ds.shard_files) == 3
+    assert sorted(ds.split) == ["test"] * 3 + ["train"] * 3  # 3 of 6 orientations
+    d = ds.read(1, ["radar/if", "camera/depth", "object/points", "object/box", "object/mesh", "sample/seed",
+                    "pose/sensor_to_world", "radar/antennas"])
+    assert d["radar/if"].shape == (4, 48, 256) and d["radar/if"].dtype == np.complex64
+    assert d["camera/depth"].shape == (4, 24, 32) and d["object/points"].shape == (4096, 3)
+    assert d["object/mesh"] == "boxcar" and d["radar/antennas"].shape == (48, 3)
+    np.testing.assert_allclose(d["object/box"][3:6], [4.2, 1.8, 1.4], atol=1e-5)
+    # every view sees the box: depth between the near face (5 m - half diagonal) and the far side
+    for depth in d["camera/depth"]:
+        hit = depth[depth > 0]
+        assert hit.size > 0 and hit.min() > 5.0 - 2.3 and hit.max() < 5.0 + 2.3
+    # orientations spread over the full turn: 6 orientations of 72 yaw steps are 60 degrees apart
+    yaws = sorted(float(np.degrees(ds.read(i, ["object/box"])["object/box"][6])) % 360 for i in range(6))
+    steps = np.diff(yaws)
+    assert np.all(steps > 60 - 10.0 - 1e-3) and np.all(steps < 60 + 10.0 + 1e-3)
+    seeds = {int(ds.read(i, ["sample/seed"])["sample/seed"]) for i in range(6)}
+    assert len(seeds) == 6
+
+
+def test_same_bytes_for_two_workers_and_split_runs_merged(assets, reference, tmp_path, capsys):
+    code, _, err = run_cli(gen_args(assets, tmp_path / "w2", "--workers", 2), capsys)
+    assert code == 0, err
+    assert shard_bytes(tmp_path / "w2") == shard_bytes(reference)
+    for i in (0, 1):
+        code, _, err = run_cli(gen_args(assets, tmp_path / f"part{i}", "--num-shards", 2, "--shard-index", i), capsys)
+        assert code == 0, err
+        assert (tmp_path / f"part{i}" / f"manifest.part-{i}-of-2.json").is_file()
+    assert sorted(shard_bytes(tmp_path / "part0")) == ["shard-00000.h5", "shard-00002.h5"]
+    code, out, err = run_cli(["merge", tmp_path / "part0", tmp_path / "part1", "--out", tmp_path / "merged"], capsys)
+    assert code == 0, err
+    assert "merged 3 shards, 6 samples" in out
+    assert shard_bytes(tmp_path / "merged") == shard_bytes(reference)
+    merged = json.loads((tmp_path / "merged" / "manifest.json").read_text())
+    ref = json.loads((reference / "manifest.json").read_text())
+    assert [s["sha256"] for s in merged["shards"]] == [s["sha256"] for s in ref["shards"]]
+    assert merged["split"] == ref["split"]
+    assert len(open_dataset(tmp_path / "merged")) == 6
+
+
+def test_kill_and_resume_gives_the_same_bytes(assets, reference, tmp_path, capsys):
+    out = tmp_path / "killed"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-c", "from rimr.cli.sim import main; main()",
+                             *map(str, gen_args(assets, out))], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while not list(out.glob("shard-*.h5")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = json.loads((out / "manifest.json").read_text())
+    assert len(before["shards"]) < 3, "the run finished before it could be killed"
+    code, _, err = run_cli(gen_args(assets, out), capsys)
+    assert code == 0, err
+    assert "resuming" in err or not before["shards"]
+    assert shard_bytes(out) == shard_bytes(reference)
+    assert not list(out.glob("*.tmp"))
+    # a rerun of a finished dataset makes nothing
+    code, _, err = run_cli(gen_args(assets, out), capsys)
+    assert code == 0 and "wrote 0 shards" in err
+
+
+def test_changed_config_is_refused(assets, reference, capsys):
+    before = shard_bytes(reference)
+    code, _, err = run_cli(gen_args(assets, reference, "--seed", 1), capsys)
+    assert code == 2
+    assert err.strip().count("\n") == 0 and "another configuration" in err
+    assert shard_bytes(reference) == before
+
+
+def test_inspect_and_preview(assets, tmp_path, capsys):
+    out = tmp_path / "cars"
+    code, _, err = run_cli(gen_args(assets, out, orientations=2, scenario="cars"), capsys)
+    assert code == 0, err
+    code, text, err = run_cli(["inspect", out], capsys)
+    assert code == 0, err
+    assert "2 samples" in text and "radar/if" in text and "scenario cars" in text and "sha256" in text
+    png = tmp_path / "p.png"
+    code, text, err = run_cli(["preview", out, "--sample", 1, "--out", png], capsys)
+    assert code == 0, err
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
+    code, _, err = run_cli(["preview", out, "--sample", 5, "--out", png], capsys)
+    assert code == 2 and "out of range" in err
+
+
+def test_inspect_catches_corruption_missing_shard_and_schema(reference, tmp_path, capsys):
+    import shutil
+
+    data = tmp_path / "copy"
+    shutil.copytree(reference, data)
+    shard = data / "shard-00001.h5"
+    raw = bytearray(shard.read_bytes())
+    raw[len(raw) // 3] ^= 0x55
+    shard.write_bytes(bytes(raw))
+    code, _, err = run_cli(["inspect", data], capsys)
+    assert code == 2 and "shard-00001.h5: sha256" in err and err.strip().count("\n") == 0
+    shard.unlink()
+    code, _, err = run_cli(["inspect", data], capsys)
+    assert code == 2 and "shard-00001.h5: shard listed in the manifest is missing" in err
+    shutil.copy(reference / "shard-00001.h5", shard)
+    with h5py.File(data / "shard-00002.h5", "r+") as f:
+        f.attrs["schema_version"] = 2
+    code, _, err = run_cli(["inspect", data, "--quick"], capsys)
+    assert code == 2 and "shard-00002.h5: schema_version 2" in err
+
+
+def test_bad_inputs_give_one_line_errors_and_write_nothing(assets, tmp_path, capsys):
+    (tmp_path / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
+    big = tmp_path / "big"
+    big.mkdir()
+    trimesh.creation.box((420.0, 180.0, 140.0)).export(big / "car.obj")  # centimetres read as metres
+    (big / "meshes.toml").write_text('[car]\nfile = "car.obj"\ncategory = "sedan"\n')
+    cases = [
+        (["--meshes", tmp_path / "nothing.obj"], "mesh file or folder not found"),
+        (["--meshes", tmp_path / "broken.glb"], "cannot read mesh"),
+        (["--meshes", big], "420.0 m long for a sedan"),
+        (["--meshes", assets, "--rig", "no-such-rig"], "unknown rig preset"),
+        (["--meshes", assets, "--scenario", "no-such-scenario"], "unknown scenario"),
+        (["--meshes", assets, "--scenario", tmp_path / "missing.toml"], "scenario file not found"),
+        (["--meshes", assets, "--split", "paper", "--orientations", 7], "needs 500 orientations"),
+        (["--meshes", assets, "--shard-index", 3, "--num-shards", 2], "--shard-index must be in 0..1"),
+    ]
+    for i, (args, message) in enumerate(cases):
+        out = tmp_path / f"out{i}"
+        code, _, err = run_cli(["generate", "--out", out, "--quality", "draft", *args], capsys)
+        assert code == 2, (args, err)
+        assert message in err, (args, err)
+        assert err.strip().count("\n") == 0, err
+        assert not out.exists() or not list(out.iterdir()), (args, list(out.iterdir()))
+    code, _, err = run_cli(["generate", "--meshes", assets, "--out", tmp_path / "q", "--quality", "ultra"], capsys)
+    assert code == 2 and "ultra" in err

@@ -1,0 +1,135 @@
+"""Stage-1 and Stage-2 torch datasets over a tiny generated dataset (real pipeline, draft quality)."""
+import os
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from torch.utils.data import DataLoader
+
+from rimr.dataset import processing
+from rimr.dataset.shards import open_dataset, write_manifest, write_shard
+from rimr.dataset.stage1 import Stage1Dataset, normalize_cube
+from rimr.dataset.stage2 import Stage2Dataset, farthest_point_sample, item_rng, resample
+from rimr.simulator.errors import RimrError
+from rimr.simulator.generate import build_config, plan_run, run_plan
+
+os.environ["RIMR_CODE_REVISION"] = "test"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("loaders")
+    trimesh.creation.box((4.2, 1.8, 1.4)).export(root / "box.obj")
+    (root / "meshes.toml").write_text('[boxcar]\nfile = "box.obj"\ncategory = "sedan"\n')
+    (root / "rig.toml").write_text('base = "3drimr-2snap"\n[camera]\nwidth = 32\nheight = 24\n')
+    config = build_config([root], orientations=2, rig=root / "rig.toml", scenario="free-space", quality="draft",
+                          shard_size=1, test_fraction=0.5, cache_cubes=True, gt_points=512)
+    run_plan(plan_run(config, root / "data"))
+    return root / "data"
+
+
+def test_stage1_items_cube_from_if_matches_processing(data):
+    ds = Stage1Dataset(data, split="train", cube_source="if")
+    assert len(ds) == 4  # one training sample x 4 views
+    item = ds[2]
+    assert item["cube"].shape == (64, 64, 256) and item["cube"].dtype == torch.float32
+    assert item["depth"].shape == (24, 32) and item["intrinsics"].shape == (3, 3)
+    assert item["sensor_to_world"].shape == (4, 4) and item["box"].shape == (7,)
+    assert item["view"] == 2 and item["index"] == int(ds.data.indices("train")[0])
+    assert float(item["cube"].max()) == pytest.approx(1.0) and float(item["cube"].min()) >= 0.0
+    raw = ds.data.read(item["index"], ["radar/if"], view=2)["radar/if"]
+    expected = normalize_cube(processing.radar_cube(raw, ds.rig))
+    np.testing.assert_allclose(item["cube"].numpy(), expected, rtol=1e-6, atol=1e-7)
+    assert len(Stage1Dataset(data, split="test")) == 4 and len(Stage1Dataset(data, split=None)) == 8
+
+
+def test_stage1_cache_cartesian_and_if_options(data):
+    from_if = Stage1Dataset(data, split="test", cube_source="if")[1]["cube"].numpy()
+    cached = Stage1Dataset(data, split="test", cube_source="cache")
+    assert cached.use_cache
+    # float16 cache: 11-bit mantissa, so relative error <= 2^-11 at the normalised peak scale
+    np.testing.assert_allclose(cached[1]["cube"].numpy(), from_if, rtol=1e-3, atol=1e-3)
+    cart = Stage1Dataset(data, split="test", frame="cartesian", cube_source="if")[0]["cube"]
+    assert tuple(cart.shape) == cached.rig.cube.cartesian_shape
+    raw = Stage1Dataset(data, split="test", return_if=True)[0]
+    assert "cube" not in raw and raw["if"].dtype == torch.complex64 and raw["if"].shape == (48, 256)
+
+
+def test_stage1_with_two_workers_matches_one_process(data):
+    ds = Stage1Dataset(data, split=None, cube_source="if")
+    batches = list(DataLoader(ds, batch_size=4, num_workers=2, shuffle=False))
+    assert len(batches) == 2 and batches[0]["cube"].shape == (4, 64, 64, 256)
+    np.testing.assert_array_equal(batches[1]["cube"][3].numpy(), ds[7]["cube"].numpy())
+    assert batches[1]["view"].tolist() == [0, 1, 2, 3]
+
+
+def test_stage2_items_are_centred_and_inside_the_box(data):
+    ds = Stage2Dataset(data, split=None, n_points=256, sampling="fps", seed=3)
+    assert len(ds) == 2
+    item = ds[0]
+    assert item["coarse"].shape == (256, 3) and item["gt"].shape == (512, 3) and item["center"].shape == (3,)
+    box = item["box"].numpy()
+    np.testing.assert_allclose(item["center"].numpy(), box[:3])
+    # depth shows only the box, so every back-projected point lies on it (yaw-rotated frame)
+    c, s = np.cos(box[6]), np.sin(box[6])
+    rot = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])  # world -> box frame
+    for cloud in (item["coarse"].numpy(), item["gt"].numpy()):
+        local = cloud @ rot.T
+        assert np.all(np.abs(local) <= box[3:6] / 2 + 0.01)
+    assert item["num_coarse"] > 256
+    again = Stage2Dataset(data, split=None, n_points=256, sampling="fps", seed=3)[0]
+    assert torch.equal(again["coarse"], item["coarse"])
+    ds.set_epoch(1)
+    assert not torch.equal(ds[0]["coarse"], item["coarse"])
+    batches = list(DataLoader(Stage2Dataset(data, split=None, n_points=256, seed=3), batch_size=1, num_workers=2))
+    assert torch.equal(batches[0]["coarse"][0], item["coarse"])
+
+
+def test_stage2_reads_a_prediction_folder(data, tmp_path):
+    """A Stage-1 prediction folder: same shards with camera/depth replaced and no radar group."""
+    src = open_dataset(data)
+    entries = []
+    for j, path in enumerate(src.shard_files):
+        import h5py
+        arrays = {}
+        with h5py.File(path, "r") as f:
+            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+            f.visititems(lambda name, obj: arrays.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+        arrays = {k: (v.astype(object) if v.dtype.kind == "O" else v) for k, v in arrays.items() if not k.startswith("radar")}
+        arrays["camera/depth"] = arrays["camera/depth"].copy()
+        arrays["camera/depth"][:, 1:] = 0.0  # the "prediction" keeps only view 0
+        name = f"shard-{j:05d}.h5"
+        entries.append({"file": name, "num_samples": 1, "sha256": write_shard(tmp_path / name, arrays, attrs)})
+    write_manifest(tmp_path, entries, config_hash="pred", split=src.manifest["split"])
+    pred = Stage2Dataset(tmp_path, split="test", n_points=128, sampling="random")
+    full = Stage2Dataset(data, split="test", n_points=128, sampling="random")
+    depth0 = src.read(int(pred.indices[0]), ["camera/depth"])["camera/depth"][0]
+    assert pred[0]["num_coarse"] == int((depth0 > 0).sum()) < full[0]["num_coarse"]
+    with pytest.raises(RimrError, match="Stage 1 needs radar IF"):
+        Stage1Dataset(tmp_path)
+
+
+def test_farthest_point_sampling_and_resampling():
+    rng = np.random.default_rng(0)
+    line = np.stack([np.linspace(0, 1, 101), np.zeros(101), np.zeros(101)], axis=1)
+    idx = farthest_point_sample(line, 4, np.random.default_rng(1))
+    start = line[idx[0], 0]
+    far, near = (1.0, 0.0) if start < 0.5 else (0.0, 1.0)
+    # after the random start come the far end, the near end, then the middle of the largest gap
+    assert line[idx[1:3], 0].tolist() == [far, near]
+    assert line[idx[3], 0] == pytest.approx((start + far) / 2, abs=0.006)
+    cloud = rng.random((2000, 3))
+    fps = resample(cloud, 64, "fps", item_rng(0, 0))
+    rnd = resample(cloud, 64, "random", item_rng(0, 0))
+
+    def min_gap(p):
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+        return d[np.triu_indices(len(p), 1)].min()
+
+    assert min_gap(fps) > 2 * min_gap(rnd)  # FPS spreads points out
+    few = rng.random((10, 3)).astype(np.float32)
+    up = resample(few, 32, "fps", item_rng(0, 1))
+    assert up.shape == (32, 3) and {tuple(p) for p in few} <= {tuple(p) for p in up}
+    assert np.array_equal(resample(cloud, 64, "fps", item_rng(5, 2)), resample(cloud, 64, "fps", item_rng(5, 2)))
+    assert resample(np.zeros((0, 3)), 8, "random", item_rng(0, 0)).shape == (8, 3)
