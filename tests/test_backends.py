@@ -1,0 +1,100 @@
+"""Ray-cast backends: one interface, same answers (Embree vs Mitsuba within 1e-4 m)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rimr.simulator.backends import get_backend, resolve_caster
+from rimr.simulator.backends.embree import EmbreeBackend
+from rimr.simulator.backends.mitsuba import mitsuba_unavailable_reason
+from rimr.simulator.errors import RimrError
+from rimr.simulator.geometry import yaw_pose
+from rimr.simulator.scene import Scene, SceneObject, box_part, make_ground
+
+CARS = Path("/work/shared/meshes/cars")
+
+
+def _scene() -> Scene:
+    """A third-party car on the ground when the shared meshes are here, else boxes on the ground."""
+    if (CARS / "SUV.glb").is_file():
+        from rimr.simulator.meshio import load_mesh
+        car = SceneObject.from_asset(load_mesh(CARS / "SUV.glb"), 0, yaw_pose(0.4))
+    else:
+        car = SceneObject(0, "boxes", (box_part("a", (4, 1.8, 1.2), "metal", (0, 0, 0.8)),
+                                       box_part("b", (0.6, 0.3, 0.6), "rubber", (1.2, 0.9, 0.3))), yaw_pose(0.4))
+    return Scene((car, make_ground(1000, "asphalt", (20, 20))))
+
+
+def _rays(n=20000, seed=0):
+    rng = np.random.default_rng(seed)
+    origins = np.tile([5.0, 0.5, 1.25], (n, 1)) + rng.normal(0, 0.05, (n, 3))
+    d = np.column_stack([-np.ones(n), rng.uniform(-0.6, 0.6, n), rng.uniform(-0.5, 0.2, n)])
+    return origins, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_embree_hits_and_provenance_on_a_known_box():
+    box = SceneObject(7, "box", (box_part("b", (1.0, 1.0, 1.0), "metal"),))
+    caster = get_backend("embree").build(Scene((box,)))
+    origins = np.array([[-3.0, 0.1, 0.2], [-3.0, 5.0, 0.0], [0.0, 0.0, 4.0]])
+    dirs = np.array([[1.0, 0, 0], [1.0, 0, 0], [0, 0, -1.0]])
+    hits = caster.intersect(origins, dirs)
+    assert np.allclose(hits.t[[0, 2]], [2.5, 3.5], atol=1e-5) and np.isinf(hits.t[1])
+    assert list(hits.object_id) == [7, -1, 7] and hits.local_triangle[1] == -1
+    assert np.allclose(np.abs(hits.normal[0]), [1, 0, 0]) and np.allclose(np.abs(hits.normal[2]), [0, 0, 1])
+    blocked = caster.occluded(origins, dirs, np.array([2.4, 10.0, 3.6]))
+    assert list(blocked) == [False, False, True]
+
+
+def test_embree_threads_give_identical_results():
+    scene = _scene()
+    o, d = _rays(40000)
+    one = EmbreeBackend(threads=1).build(scene).intersect(o, d)
+    two = EmbreeBackend(threads=2).build(scene).intersect(o, d)
+    assert np.array_equal(one.triangle, two.triangle) and np.array_equal(one.t, two.t)
+
+
+def test_backend_registry():
+    with pytest.raises(KeyError, match="embree"):
+        get_backend("optix")
+    assert get_backend("embree").name == "embree"
+    scene = _scene()
+    caster = get_backend("embree").build(scene)
+    assert resolve_caster(scene, caster) is caster
+    with pytest.raises(RimrError, match="different scene"):
+        resolve_caster(Scene(scene.objects[:1]), caster)
+
+
+@pytest.mark.skipif(mitsuba_unavailable_reason() is not None, reason=f"Mitsuba cannot run here: "
+                    f"{mitsuba_unavailable_reason()}")
+def test_embree_and_mitsuba_agree():
+    scene = _scene()
+    o, d = _rays()
+    a = get_backend("embree").build(scene)
+    b = get_backend("mitsuba").build(scene)
+    ha, hb = a.intersect(o, d), b.intersect(o, d)
+    assert ha.hit.mean() > 0.5
+    assert np.array_equal(ha.hit, hb.hit)
+    same = ha.triangle == hb.triangle
+    # rays through a shared edge may pick either neighbour; they still agree on the distance
+    assert same.mean() > 0.999
+    assert np.max(np.abs(ha.t[ha.hit] - hb.t[hb.hit])) < 1e-4
+    assert np.array_equal(ha.object_id, hb.object_id)
+    tmax = np.full(len(o), 4.0)
+    assert np.mean(a.occluded(o, d, tmax) == b.occluded(o, d, tmax)) > 0.999
+
+
+@pytest.mark.skipif(mitsuba_unavailable_reason() is not None, reason=f"Mitsuba cannot run here: "
+                    f"{mitsuba_unavailable_reason()}")
+def test_tracer_gives_the_same_paths_with_both_backends():
+    from rimr.simulator.geometry import look_at
+    from rimr.simulator.rig import load_rig
+    from rimr.simulator.tracer import TraceSettings, trace_paths
+    scene = _scene()
+    rig = load_rig("iwr6843isk")
+    pose = look_at([5.0, 0.0, 1.25], [0, 0, 1.25])
+    settings = TraceSettings(angular_step_deg=0.5, max_bounces=2)
+    pa = trace_paths(scene, rig, pose, settings, backend="embree")
+    pb = trace_paths(scene, rig, pose, settings, backend="mitsuba")
+    assert abs(len(pa) - len(pb)) <= 0.002 * len(pa)
+    pow_a, pow_b = (np.abs(p.amplitude) ** 2 for p in (pa, pb))
+    assert abs(pow_a.sum() / pow_b.sum() - 1) < 0.01
