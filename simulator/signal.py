@@ -37,8 +37,11 @@ log = logging.getLogger(__name__)
 
 #: finufft tolerance of the fast method; its relative error against the direct sum stays <= 1e-7
 FAST_EPS = 1e-9
-#: upper bound on antennas x paths float64 values held at once (about 32 MiB per array)
+#: upper bound on antennas x paths float64 values held at once by the direct sum (32 MiB per array)
 _CHUNK_VALUES = 4_000_000
+#: the fast method works on blocks of at most this many antennas x paths values (512 KiB per array),
+#: so its elementwise passes run from cache instead of memory; NUFFTs of path blocks are summed
+_CACHE_VALUES = 1 << 16
 
 
 def _antennas(rig: Rig, tx_m, rx_m) -> tuple[np.ndarray, np.ndarray]:
@@ -85,6 +88,13 @@ class _Geometry:
         self.first = np.ascontiguousarray(paths.first_m.T)  # 3 P
         self.last = np.ascontiguousarray(paths.last_m.T)  # 3 P
         self.interior = paths.interior_m  # P
+
+    def block(self, start: int, stop: int) -> "_Geometry":
+        """The paths start:stop (views, no copies)."""
+        sub = object.__new__(_Geometry)
+        sub.first, sub.last = self.first[:, start:stop], self.last[:, start:stop]
+        sub.interior = self.interior[start:stop]
+        return sub
 
     def delays(self, tx: np.ndarray, rx: np.ndarray) -> np.ndarray:
         """[a, P] exact delays tau [s] for antennas tx, rx [a, 3].
@@ -142,7 +152,6 @@ def _fast(paths: PathSet, rig: Rig, tx, rx, out, eps: float, nthreads: int | Non
     # finufft returns modes k = -N/2 .. N/2 - 1 (modeord 0); sample n = k + N/2, i.e. the strengths
     # carry an extra exp(i N/2 theta) and output index j is sample j directly.
     k0 = n // 2
-    chunk = max(1, _CHUNK_VALUES // len(paths))
     geo = _Geometry(paths)
     two_pi = 2.0 * np.pi
     theta_per_s = two_pi * c.slope_hz_per_s / c.sample_rate_hz
@@ -150,22 +159,26 @@ def _fast(paths: PathSet, rig: Rig, tx, rx, out, eps: float, nthreads: int | Non
     # unwrapped theta: k0 is an integer, so wrapping theta changes it by whole turns only
     phase_a = two_pi * c.start_freq_hz + k0 * theta_per_s
     phase_b = np.pi * c.slope_hz_per_s
-    for s in range(0, len(tx), chunk):
-        tau = geo.delays(tx[s:s + chunk], rx[s:s + chunk])  # a P
-        theta = theta_per_s * tau
-        # finufft takes points in [-3 pi, 3 pi); in-range paths have theta in [0, 2 pi)
-        if theta.max() >= 3.0 * np.pi or theta.min() < -3.0 * np.pi:
-            theta -= two_pi * np.floor(theta / two_pi + 0.5)  # into [-pi, pi)
-        phase = tau * -phase_b
-        phase += phase_a
-        phase *= tau
-        strength = np.empty(phase.shape, np.complex128)  # a P
-        np.cos(phase, out=strength.real)
-        np.sin(phase, out=strength.imag)
-        strength *= paths.amplitude[None, :]
-        for i in range(len(tau)):
-            plan.setpts(np.ascontiguousarray(theta[i]))
-            out[s + i] = plan.execute(np.ascontiguousarray(strength[i]))
+    for p0 in range(0, len(paths), _CACHE_VALUES):
+        g = geo.block(p0, p0 + _CACHE_VALUES)
+        amp = paths.amplitude[p0:p0 + _CACHE_VALUES]
+        chunk = max(1, _CACHE_VALUES // len(amp))
+        for s in range(0, len(tx), chunk):
+            tau = g.delays(tx[s:s + chunk], rx[s:s + chunk])  # a p
+            theta = theta_per_s * tau
+            # finufft takes points in [-3 pi, 3 pi); in-range paths have theta in [0, 2 pi)
+            if theta.max() >= 3.0 * np.pi or theta.min() < -3.0 * np.pi:
+                theta -= two_pi * np.floor(theta / two_pi + 0.5)  # into [-pi, pi)
+            phase = tau * -phase_b
+            phase += phase_a
+            phase *= tau
+            strength = np.empty(phase.shape, np.complex128)  # a p
+            np.cos(phase, out=strength.real)
+            np.sin(phase, out=strength.imag)
+            strength *= amp[None, :]
+            for i in range(len(tau)):
+                plan.setpts(theta[i])
+                out[s + i] += plan.execute(strength[i])
 
 
 # ---------------------------------------------------------------------------------------------
