@@ -150,7 +150,8 @@ class Capture:
                             f"rig {rig.name!r} needs {len(rig.array.tdm_order)} x "
                             f"{len(rig.array.rx)} x {rig.chirp.num_samples}")
         stops = rig.num_antennas // per_frame
-        lead = tuple(self.meta["frame"].get("leading_shape") or [f // stops])
+        lead = self.meta["frame"].get("leading_shape")
+        lead = (f // stops,) if lead is None else tuple(int(v) for v in lead)  # [] = one [A, N]
         if int(np.prod(lead, dtype=np.int64)) * stops != f:
             raise RimrError(f"{self.path}: {f} frames do not split into leading shape {list(lead)} "
                             f"x {stops} slider stops")

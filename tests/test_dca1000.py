@@ -60,6 +60,8 @@ def test_truncated_and_mis_sized_files_are_refused(tmp_path):
     x = np.zeros((12, 256), np.complex64)
     path, _ = write_capture(tmp_path / "c.bin", x, rig)
     full = path.read_bytes()
+    cap = read_capture(path)
+    assert cap.to_if().shape == (12, 256)  # a single [A, N] comes back as it went in
     path.write_bytes(full[:-100])
     with pytest.raises(RimrError) as err:
         read_capture(path)

@@ -54,7 +54,7 @@ def test_targets_writes_a_shard_an_outside_tool_can_process(tmp_path, capsys):
     assert min(abs(p - 3.2) for p in peaks) < bin_m and min(abs(p - 5.0) for p in peaks) < bin_m
 
     # the raw capture decodes to the shard's samples (both after the ADC model)
-    np.testing.assert_array_equal(read_capture(out / "capture.bin").to_if()[None], x)
+    np.testing.assert_array_equal(read_capture(out / "capture.bin").to_if()[None, None], x)
 
 
 def test_targets_is_deterministic_and_seeded(tmp_path, capsys):
