@@ -16,7 +16,10 @@ Two implementations give the same numbers:
   every antenna's own delays, so range migration across a SAR aperture is exact, not expanded.
   theta of paths far beyond the maximum range is wrapped into [-pi, pi): the samples are integer
   multiples of theta, so this is exact and reproduces their aliasing, as on the real sensor.
-  Work is chunked over antennas, so memory is O(antenna_chunk x paths), never antennas x paths.
+  Work runs on blocks of at most 65536 antenna x path values (paths in blocks whose NUFFTs are
+  summed, antennas in chunks), so beyond the path set itself it needs a few MiB for any number of
+  paths x antennas, and its elementwise passes stay in cache. Its relative error against the direct
+  sum is about 1e-9 (finufft tolerance `FAST_EPS`); the tests hold it to 1e-5.
 
 The IF power |a|^2 equals the received RF power (unit mixer conversion gain); noise and ADC full
 scale refer to the same point.
@@ -64,7 +67,8 @@ def synthesize_if(paths: PathSet, rig: Rig, *, method: str = "fast", tx_m: np.nd
 
     paths: sensor-frame paths, P of them. tx_m, rx_m: [A, 3] antenna positions (default: the rig's
     virtual elements, slider stops included); pass a subset to synthesize only those antennas.
-    method: "fast" (finufft, default) or "direct" (exact float64 sum). Returns `dtype` [A, N].
+    method: "fast" (finufft, default) or "direct" (exact float64 sum). Both compute in float64 and
+    return `dtype` [A, N]. nthreads: finufft threads (None: its default, OMP_NUM_THREADS).
     """
     tx, rx = _antennas(rig, tx_m, rx_m)
     paths = _nonzero(paths)
