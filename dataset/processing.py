@@ -21,6 +21,8 @@ elevation aperture can be as small as two cells.
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy import ndimage
 
@@ -136,6 +138,20 @@ def cartesian_sample_indices(rig: Rig) -> np.ndarray:
     return np.stack([i_az, i_el, i_r])
 
 
+def _check_cube_shape(shape: tuple[int, ...], rig: Rig) -> None:
+    spec = rig.cube
+    want = (spec.azimuth_bins, spec.elevation_bins, spec.range_bins)
+    if tuple(shape[-3:]) != want:
+        raise ValueError(f"cube ends in {tuple(shape[-3:])}, rig {rig.name!r} makes {want} cubes")
+
+
+@lru_cache(maxsize=8)
+def _cached_sample_indices(rig: Rig) -> np.ndarray:
+    idx = cartesian_sample_indices(rig)
+    idx.setflags(write=False)
+    return idx
+
+
 def cartesian_cube(cube: np.ndarray, rig: Rig) -> np.ndarray:
     """Spherical cube [..., Az, El, R] -> Cartesian cube float32 [..., X, H, D] (trilinear).
 
@@ -143,7 +159,8 @@ def cartesian_cube(cube: np.ndarray, rig: Rig) -> np.ndarray:
     cartesian_shape); voxels outside the spherical cube are 0.
     """
     c = np.asarray(cube, np.float32)
-    idx = cartesian_sample_indices(rig)
+    _check_cube_shape(c.shape, rig)
+    idx = _cached_sample_indices(rig)  # 3 X H D
     lead = c.shape[:-3]
     flat = c.reshape((-1,) + c.shape[-3:])
     out = np.stack([ndimage.map_coordinates(v, idx, order=1, mode="grid-constant", cval=0.0)

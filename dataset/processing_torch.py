@@ -6,6 +6,8 @@ return float32 tensors on `device`.
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -75,16 +77,23 @@ def radar_cube(if_samples: torch.Tensor, rig: Rig) -> torch.Tensor:
     return cube.abs().reshape(lead + tuple(cube.shape[-3:]))
 
 
+@lru_cache(maxsize=8)
+def _cartesian_grid(rig: Rig, size: tuple[int, int, int], device: str) -> torch.Tensor:
+    """grid_sample grid [1, X, H, D, 3] of the Cartesian voxel centres for a cube of `size`."""
+    idx = _np.cartesian_sample_indices(rig)  # 3 X H D: (az, el, range) fractional indices
+    # grid_sample with align_corners=True maps -1 / +1 to the first / last sample; its last grid axis
+    # is (W, H, D) of the input = (range, el, az) here
+    norm = [2.0 * idx[k] / max(size[k] - 1, 1) - 1.0 for k in range(3)]
+    return _tensor(np.stack([norm[2], norm[1], norm[0]], axis=-1)[None], device)
+
+
 def cartesian_cube(cube: torch.Tensor, rig: Rig) -> torch.Tensor:
     """Spherical cube [..., Az, El, R] -> Cartesian cube float32 [..., X, H, D] (trilinear)."""
     c = torch.as_tensor(cube, dtype=torch.float32)
     lead = tuple(c.shape[:-3])
     size = c.shape[-3:]
-    idx = _np.cartesian_sample_indices(rig)  # 3 X H D: (az, el, range) fractional indices
-    # grid_sample with align_corners=True maps -1 / +1 to the first / last sample; its last grid axis
-    # is (W, H, D) of the input = (range, el, az) here
-    norm = [2.0 * idx[k] / max(size[k] - 1, 1) - 1.0 for k in range(3)]
-    grid = _tensor(np.stack([norm[2], norm[1], norm[0]], axis=-1)[None], c.device)  # 1 X H D 3
+    _np._check_cube_shape(tuple(size), rig)
+    grid = _cartesian_grid(rig, tuple(size), str(c.device))  # 1 X H D 3
     inp = c.reshape((1, -1) + tuple(size))  # 1 B Az El R: the batch shares one grid as channels
     out = F.grid_sample(inp, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return out.reshape(lead + tuple(out.shape[-3:]))
