@@ -42,7 +42,7 @@ class _Progress:
 @click.argument("more_meshes", nargs=-1, type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Dataset folder to write.")
 @click.option("--orientations", type=int, default=None,
-              help="Poses per mesh [default: 8; 500 with --split paper].")
+              help="Poses per mesh [default: 4; 500 with --split paper].")
 @click.option("--views", type=int, default=None, help="Radar+camera views per sample [default: the rig's].")
 @click.option("--rig", default="3drimr-2snap", show_default=True, help="Rig preset or TOML file.")
 @click.option("--scenario", default="cars", show_default=True, help="Scenario preset or TOML file.")

@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .generate import GenerateConfig, sample_seed
+from .generate_config import GenerateConfig, sample_seed
 
 log = logging.getLogger(__name__)
 

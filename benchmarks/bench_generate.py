@@ -1,0 +1,147 @@
+"""Benchmark: dataset generation speed, size on disk and memory, and where a sample's time goes.
+
+For each mesh set (the project's cars in assets/cars when present, the third-party cars in
+../shared/meshes/cars, read in place) it generates one orientation per mesh at the given quality
+(default: default) with 1 and with 2 worker processes, side by side in one run, each case in a
+fresh subprocess so peak memory is its own. Reports four-view samples per second, bytes per view on
+disk, peak resident memory per worker, and a per-stage breakdown of one sample (scene, ray tracing,
+IF synthesis, noise, depth, GT) with the number of paths per view.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_generate.py [--quality draft] [--orientations 1]
+
+Targets (issue 4): a four-view 2-snapshot car sample <= 0.5 s on 2 cores, <= 150 KB per view,
+<= 1.5 GB per worker.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("RIMR_CODE_REVISION", "bench")
+
+REPO = Path(__file__).resolve().parents[1]
+MESH_SETS = {"project": REPO / "assets" / "cars", "third-party": REPO.parent / "shared" / "meshes" / "cars"}
+
+
+def _one_case(meshes: str, workers: int, quality: str, orientations: int) -> dict:
+    """Run in a subprocess: generate into a temporary folder and report rate, bytes and memory."""
+    from rimr.simulator.generate import build_config, plan_run, run_plan
+
+    config = build_config([meshes], orientations=orientations, quality=quality, test_fraction=0.0,
+                          shard_size=1000)
+    with tempfile.TemporaryDirectory() as out:
+        plan = plan_run(config, out)
+        t0 = time.perf_counter()
+        run_plan(plan, workers=workers)
+        dt = time.perf_counter() - t0
+        size = sum(p.stat().st_size for p in Path(out).glob("shard-*.h5"))
+    n_views = config.rig.views.count
+    self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return {"samples": config.num_samples, "seconds": dt, "samples_per_s": config.num_samples / dt,
+            "bytes_per_view": size / (config.num_samples * n_views),
+            "peak_worker_mb": (child_kb if workers > 1 else self_kb) / 1024.0, "parent_mb": self_kb / 1024.0}
+
+
+def _breakdown(meshes: str, quality: str) -> dict:
+    """Time each stage of one sample of every mesh (the pipeline of simulator/sample.py, stage by stage)."""
+    import dataclasses
+
+    import numpy as np
+
+    from rimr.simulator import camera, meshio
+    from rimr.simulator.backends import get_backend
+    from rimr.simulator.generate_config import build_config, sample_seed
+    from rimr.simulator.scenarios import ScenarioConfig, build_scene
+    from rimr.simulator.signal import add_thermal_noise, synthesize_if
+    from rimr.simulator.tracer import TraceSettings, trace_paths
+
+    config = build_config([meshes], orientations=1, quality=quality, test_fraction=0.0)
+    rig, scen, settings = config.rig, ScenarioConfig(**config.scenario), TraceSettings(**config.trace)
+    poses = rig.views.poses()
+    t = dict.fromkeys(("load", "scene+bvh", "trace", "if", "noise", "depth", "gt"), 0.0)
+    paths_per_view = []
+    for m, entry in enumerate(config.meshes):
+        t0 = time.perf_counter()
+        asset = meshio.load_mesh(entry.path, name=entry.name, **entry.hints)
+        t1 = time.perf_counter()
+        scene, _ = build_scene(scen, asset, sample_seed(config.config_hash, m), rig, orientation=0)
+        caster = get_backend("embree").build(scene)
+        dcaster = camera.depth_caster(scene, "embree")
+        t2 = time.perf_counter()
+        t["load"] += t1 - t0
+        t["scene+bvh"] += t2 - t1
+        rng = np.random.default_rng(m)
+        for v, pose in enumerate(poses):
+            a = time.perf_counter()
+            paths = trace_paths(scene, rig, pose, dataclasses.replace(settings, seed=v), backend=caster)
+            b = time.perf_counter()
+            x = synthesize_if(paths, rig)
+            c = time.perf_counter()
+            add_thermal_noise(x, rig, rng)
+            d = time.perf_counter()
+            camera.render_depth(scene, rig, pose, backend=dcaster)
+            e = time.perf_counter()
+            t["trace"] += b - a
+            t["if"] += c - b
+            t["noise"] += d - c
+            t["depth"] += e - d
+            paths_per_view.append(len(paths))
+        a = time.perf_counter()
+        target = scene.by_id(scene.target_ids[0])
+        camera.object_points(target, config.gt_points, rng)
+        camera.object_box(target)
+        t["gt"] += time.perf_counter() - a
+    n = len(config.meshes)
+    return {"per_sample_s": {k: v / n for k, v in t.items()}, "paths_per_view_median": float(np.median(paths_per_view)),
+            "paths_per_view_max": int(np.max(paths_per_view)), "meshes": n}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quality", default="default", choices=["draft", "default", "high"])
+    ap.add_argument("--orientations", type=int, default=1, help="orientations per mesh in each case")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--case", nargs=2, metavar=("MESHES", "WORKERS"), help=argparse.SUPPRESS)
+    ap.add_argument("--breakdown", metavar="MESHES", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.case:
+        print(json.dumps(_one_case(args.case[0], int(args.case[1]), args.quality, args.orientations)))
+        return
+    if args.breakdown:
+        print(json.dumps(_breakdown(args.breakdown, args.quality)))
+        return
+    print(f"quality {args.quality}, {args.orientations} orientation(s) per mesh, rig 3drimr-2snap, scenario cars, "
+          f"{os.cpu_count()} CPUs")
+    for label, folder in MESH_SETS.items():
+        if not folder.is_dir():
+            print(f"{label}: {folder} not present, skipped")
+            continue
+        base = [sys.executable, __file__, "--quality", args.quality, "--orientations", str(args.orientations)]
+        out = subprocess.run(base + ["--breakdown", str(folder)], capture_output=True, text=True, check=True)
+        bd = json.loads(out.stdout.strip().splitlines()[-1])
+        stages = ", ".join(f"{k} {v:.3f}" for k, v in bd["per_sample_s"].items())
+        print(f"{label} cars ({bd['meshes']} meshes): one worker, per sample [s]: {stages}; paths per view "
+              f"median {bd['paths_per_view_median']:.0f}, max {bd['paths_per_view_max']}")
+        rates = {}
+        for w in args.workers:
+            out = subprocess.run(base + ["--case", str(folder), str(w)], capture_output=True, text=True, check=True)
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            rates[w] = r["samples_per_s"]
+            print(f"  {w} worker(s): {r['samples']} samples in {r['seconds']:.1f} s = {r['samples_per_s']:.3f} "
+                  f"samples/s ({1.0 / r['samples_per_s']:.2f} s per four-view sample), "
+                  f"{r['bytes_per_view'] / 1024:.1f} KB per view, peak {r['peak_worker_mb']:.0f} MB per worker")
+        if 1 in rates and 2 in rates:
+            print(f"  speed-up 2 vs 1 workers: {rates[2] / rates[1]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,255 @@
+"""The generation plan's configuration: meshes, rig, scenario, quality, split, and its hash.
+
+`build_config` resolves and checks every user input of `rimr-sim generate` (mesh files and their
+sidecars, rig and scenario presets or files, quality, split) before anything is written. The
+`GenerateConfig` it returns is everything the dataset bytes depend on; its `config_hash` names the
+dataset (resume refuses a folder with another hash) and seeds every sample (`sample_seed`).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import RimrError
+
+
+#: quality names = trace presets (ray spacing, bounces) in simulator.tracer.TRACE_PRESETS
+QUALITIES = ("draft", "default", "high")
+#: split presets: name -> (train orientations, test orientations) per mesh
+SPLIT_PRESETS = {"paper": (300, 200)}
+#: orientations per mesh when neither --orientations nor --split is given: a small first dataset
+#: (8 cars x 4 orientations x 4 views) that finishes in a few minutes on 2 cores
+DEFAULT_ORIENTATIONS = 4
+
+
+@dataclass(frozen=True)
+class MeshEntry:
+    """One mesh of the plan: a display name, its file, its category and a content hash."""
+
+    name: str
+    path: str
+    category: str
+    sha256: str  #: of the file bytes plus its import hints, so an edited mesh changes the config
+    hints: dict = field(default_factory=dict)  #: meshio import hints (scale, up, forward, materials)
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Everything the bytes of a dataset depend on (and nothing they do not, such as workers)."""
+
+    meshes: tuple[MeshEntry, ...]
+    orientations: int
+    rig_json: str  #: `Rig.to_json()` of the input rig (views already set)
+    scenario: dict  #: resolved scenario settings (name + parameters), JSON-able
+    quality: str
+    seed: int
+    shard_size: int
+    test_orientations: tuple[int, ...]  #: orientation indices that go to the test split
+    trace: dict = field(default_factory=dict)  #: TraceSettings of the quality preset (asdict)
+    gt_points: int = 4096
+    cache_cubes: bool = False
+    sar_rig_json: str | None = None  #: full-scale reference rig, or None
+
+    def __post_init__(self) -> None:
+        if not self.meshes:
+            raise RimrError("generate: no meshes given")
+        for name, value in (("orientations", self.orientations), ("shard_size", self.shard_size),
+                            ("gt_points", self.gt_points)):
+            if not isinstance(value, int) or value < 1:
+                raise RimrError(f"generate: --{name.replace('_', '-')} must be a positive integer, got {value!r}")
+        if self.quality not in QUALITIES:
+            raise RimrError(f"generate: --quality must be one of {', '.join(QUALITIES)}, got {self.quality!r}")
+        if any(not 0 <= o < self.orientations for o in self.test_orientations):
+            raise RimrError("generate: test orientations outside 0..orientations-1")
+
+    # -- derived ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "meshes": [{"name": m.name, "file": Path(m.path).name, "category": m.category, "sha256": m.sha256}
+                       for m in self.meshes],
+            "orientations": self.orientations,
+            "rig": json.loads(self.rig_json),
+            "scenario": self.scenario,
+            "quality": self.quality,
+            "trace": self.trace,
+            "seed": self.seed,
+            "shard_size": self.shard_size,
+            "test_orientations": list(self.test_orientations),
+            "gt_points": self.gt_points,
+            "cache_cubes": self.cache_cubes,
+            "sar_rig": None if self.sar_rig_json is None else json.loads(self.sar_rig_json),
+        }
+
+    @property
+    def config_hash(self) -> str:
+        """sha256 of the canonical JSON of `to_dict()` (mesh contents included, paths not)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+    @property
+    def rig(self):
+        from .rig import Rig
+        return Rig.from_json(self.rig_json)
+
+    @property
+    def sar_rig(self):
+        from .rig import Rig
+        return None if self.sar_rig_json is None else Rig.from_json(self.sar_rig_json)
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.meshes) * self.orientations
+
+    @property
+    def num_shards(self) -> int:
+        return math.ceil(self.num_samples / self.shard_size)
+
+    def sample(self, g: int) -> tuple[int, int]:
+        """(mesh index, orientation index) of global sample g."""
+        return g % len(self.meshes), g // len(self.meshes)
+
+    def shard_range(self, j: int) -> range:
+        return range(j * self.shard_size, min(self.num_samples, (j + 1) * self.shard_size))
+
+    def split_labels(self) -> list[str]:
+        test = set(self.test_orientations)
+        return ["test" if self.sample(g)[1] in test else "train" for g in range(self.num_samples)]
+
+
+def sample_seed(config_hash: str, g: int) -> int:
+    """The seed of global sample g: a function of the configuration and g only (63 bits)."""
+    digest = hashlib.sha256(f"{config_hash}:{g}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & (2 ** 63 - 1)
+
+
+def split_orientations(orientations: int, *, split: str | None, test_fraction: float | None,
+                      seed: int) -> tuple[int, tuple[int, ...]]:
+    """(orientations, test orientation indices) for a split preset or a test fraction.
+
+    "paper": 300 training + 200 test orientations per mesh (the first 300 are training; orientations
+    are drawn at random per sample, so that is a random partition). A fraction picks a seeded random
+    subset of the orientation indices, the same for every mesh, so every model is split alike.
+    """
+    if split is not None:
+        if split not in SPLIT_PRESETS:
+            raise RimrError(f"generate: unknown split preset {split!r} (presets: {', '.join(SPLIT_PRESETS)})")
+        n_train, n_test = SPLIT_PRESETS[split]
+        if orientations not in (None, n_train + n_test):
+            raise RimrError(f"generate: --split {split} needs {n_train + n_test} orientations "
+                            f"({n_train} train + {n_test} test), got --orientations {orientations}")
+        return n_train + n_test, tuple(range(n_train, n_train + n_test))
+    fraction = 0.0 if test_fraction is None else float(test_fraction)
+    if not 0.0 <= fraction < 1.0:
+        raise RimrError(f"generate: --test-fraction must be in [0, 1), got {test_fraction!r}")
+    n_test = int(round(fraction * orientations))
+    rng = np.random.default_rng([seed, 0x5E17])
+    return orientations, tuple(sorted(int(o) for o in rng.choice(orientations, n_test, replace=False)))
+
+
+def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None = None,
+                   check: bool = True) -> tuple[MeshEntry, ...]:
+    """Mesh files (folders expand to the meshes their sidecar lists) -> plan entries.
+
+    With `check`, every mesh is loaded once here, so a bad file, wrong units (the loader's size check)
+    or an unknown material stops the run before anything is written.
+    """
+    from . import meshio
+
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = meshio.list_meshes(p)
+            if not found:
+                raise RimrError(f"{p}: no mesh files in the folder")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise RimrError(f"{p}: mesh file or folder not found")
+    entries: list[MeshEntry] = []
+    seen: set[str] = set()
+    for f in files:
+        if not f.is_file():
+            raise RimrError(f"{f}: mesh file not found (listed in {f.parent / meshio.SIDECAR_NAME})")
+        table, side = meshio.sidecar_entry(f)
+        hints = {k: v for k, v in side.items() if k != "file"}
+        hints.update(overrides)
+        name = table or f.stem
+        if name in seen:
+            raise RimrError(f"{f}: mesh name {name!r} given twice")
+        seen.add(name)
+        if check:
+            asset = meshio.load_mesh(f, name=name, **{k: v for k, v in hints.items() if k != "file"})
+            category = asset.category
+        else:
+            category = str(hints.get("category", "generic"))
+        h = hashlib.sha256(f.read_bytes())
+        h.update(json.dumps(hints, sort_keys=True).encode())
+        entries.append(MeshEntry(name, str(f.resolve()), category, h.hexdigest(), hints))
+    return tuple(entries)
+
+
+def _views_override(rig, views: int | None):
+    """The rig with `views` radar+camera pairs (a square layout becomes the equivalent ring)."""
+    from .rig import Rig
+
+    if views is None or views == rig.views.count:
+        return rig
+    if not isinstance(views, int) or views < 1:
+        raise RimrError(f"generate: --views must be a positive integer, got {views!r}")
+    d = rig.to_dict()
+    v = d["views"]
+    if v["layout"] == "square":  # edge midpoints of the square = a ring of radius side / 2 from 0 deg
+        v.update(layout="ring", radius_m=v["square_side_m"] / 2.0, start_deg=0.0)
+    elif v["layout"] == "explicit":
+        raise RimrError(f"generate: --views {views} cannot change the explicit view list of rig {rig.name!r}")
+    v["count"] = views
+    return Rig.from_dict(d, source=f"rig {rig.name} with --views {views}")
+
+
+def sar_reference_rig(rig):
+    """The full-scale 24 x 64 SAR array of the 3drimr-sar preset on the input rig's chirp, camera,
+    views and receiver: the reference beside the 2-snapshot input."""
+    from .rig import Rig, load_rig
+
+    sar = load_rig("3drimr-sar").to_dict()
+    d = rig.to_dict()
+    d.update(name="3drimr-sar", array=sar["array"], sar=sar["sar"])
+    return Rig.from_dict(d, source="3drimr-sar reference rig")
+
+
+def build_config(meshes: Sequence[str | Path], *, orientations: int | None = None, views: int | None = None,
+                 rig: str | Path = "3drimr-2snap", scenario: str | Path = "cars", seed: int = 0,
+                 quality: str = "default", shard_size: int = 32, split: str | None = None,
+                 test_fraction: float | None = 0.2, cache_cubes: bool = False, sar_reference: bool = False,
+                 gt_points: int = 4096, mesh_overrides: dict[str, Any] | None = None,
+                 check_meshes: bool = True) -> GenerateConfig:
+    """Resolve and check every input of a generate run (meshes, rig, scenario, quality, split)."""
+    import dataclasses
+
+    from .rig import load_rig
+    from .scenarios import load_scenario
+    from .tracer import trace_settings
+
+    if quality not in QUALITIES:
+        raise RimrError(f"generate: --quality must be one of {', '.join(QUALITIES)}, got {quality!r}")
+    if not isinstance(seed, int) or seed < 0:
+        raise RimrError(f"generate: --seed must be a non-negative integer, got {seed!r}")
+    the_rig = _views_override(load_rig(rig), views)
+    scen = load_scenario(scenario)
+    trace = dataclasses.asdict(trace_settings(quality))
+    n_orient, test = split_orientations(DEFAULT_ORIENTATIONS if orientations is None and split is None else orientations,
+                                       split=split, test_fraction=test_fraction, seed=seed)
+    entries = resolve_meshes(meshes, mesh_overrides, check=check_meshes)
+    return GenerateConfig(
+        meshes=entries, orientations=n_orient, rig_json=the_rig.to_json(), scenario=scen.to_dict(),
+        quality=quality, seed=seed, shard_size=shard_size, test_orientations=test, trace=trace,
+        gt_points=gt_points, cache_cubes=cache_cubes,
+        sar_rig_json=sar_reference_rig(the_rig).to_json() if sar_reference else None)
