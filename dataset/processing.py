@@ -85,11 +85,20 @@ def grid_cells(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return cells, inverse.reshape(-1), counts
 
 
+def angle_steering(bins: int, span: int) -> np.ndarray:
+    """[bins, span] complex128: exp(+2 pi j m (k - bins/2) / bins), the zero-padded, fftshifted DFT
+    of `span` occupied grid cells (row k = output bin, column m = grid cell)."""
+    k = np.arange(bins) - bins // 2
+    return np.exp(2j * np.pi * np.outer(k, np.arange(span)) / bins)
+
+
 def radar_cube(if_samples: np.ndarray, rig: Rig) -> np.ndarray:
     """IF samples [..., A, N] -> magnitude cube float32 [..., az_bins, el_bins, range_bins].
 
-    Elements sharing a grid cell are averaged; empty cells are zero; the angle FFTs are zero-padded
-    to the cube size and fftshifted so that index grows with u (right) and v (up).
+    Elements sharing a grid cell are averaged; empty cells are zero; the angle transforms are the
+    zero-padded, fftshifted DFTs over the grid (index grows with u, right, and v, up), computed as
+    two small matrix products over the occupied span only, which equals the padded FFTs and is
+    several times cheaper when the span is much smaller than the cube (2 elevation rows here).
     """
     x = np.asarray(if_samples)
     spec = rig.cube
@@ -101,12 +110,14 @@ def radar_cube(if_samples: np.ndarray, rig: Rig) -> np.ndarray:
     acc = np.zeros((len(cells),) + lead + (spec.range_bins,), np.complex128)  # C ... R
     np.add.at(acc, inverse, np.moveaxis(r, -2, 0))
     acc /= counts.reshape((-1,) + (1,) * (acc.ndim - 1))
-    grid = np.zeros(lead + (spec.azimuth_bins, spec.elevation_bins, spec.range_bins), np.complex128)
+    span_az, span_el = (int(v) + 1 for v in cells.max(axis=0))
+    grid = np.zeros(lead + (span_az, span_el, spec.range_bins), np.complex128)  # ... Ma Me R
     grid[..., cells[:, 0], cells[:, 1], :] = np.moveaxis(acc, 0, -2)
-    # sum_m x_m exp(+2 pi j m k / M) = M ifft; the 1 / C makes a lone target peak at its amplitude
-    scale = spec.azimuth_bins * spec.elevation_bins / len(cells)
-    cube = np.fft.ifft2(grid, axes=(-3, -2)) * scale
-    cube = np.fft.fftshift(cube, axes=(-3, -2))
+    e_az = angle_steering(spec.azimuth_bins, span_az) / len(cells)  # Az Ma; 1/C: peak = amplitude
+    e_el = angle_steering(spec.elevation_bins, span_el)  # El Me
+    t = e_az @ grid.reshape(lead + (span_az, span_el * spec.range_bins))  # ... Az (Me R)
+    t = t.reshape(lead + (spec.azimuth_bins, span_el, spec.range_bins))
+    cube = e_el @ t  # ... Az El R
     return np.abs(cube).astype(np.float32)
 
 

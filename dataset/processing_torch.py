@@ -66,14 +66,13 @@ def radar_cube(if_samples: torch.Tensor, rig: Rig) -> torch.Tensor:
     acc = torch.zeros((r.shape[0], len(cells), spec.range_bins), dtype=r.dtype, device=dev)  # B C R
     acc.index_add_(1, torch.as_tensor(inverse, device=dev), r)
     acc = acc / _tensor(counts, dev).reshape(1, -1, 1)
-    grid = torch.zeros((r.shape[0], spec.azimuth_bins * spec.elevation_bins, spec.range_bins),
-                       dtype=r.dtype, device=dev)
-    flat_cell = torch.as_tensor(cells[:, 0] * spec.elevation_bins + cells[:, 1], device=dev)
-    grid[:, flat_cell, :] = acc
-    grid = grid.reshape(-1, spec.azimuth_bins, spec.elevation_bins, spec.range_bins)
-    scale = spec.azimuth_bins * spec.elevation_bins / len(cells)
-    cube = torch.fft.ifft2(grid, dim=(-3, -2)) * scale
-    cube = torch.fft.fftshift(cube, dim=(-3, -2))
+    span_az, span_el = (int(v) + 1 for v in cells.max(axis=0))
+    grid = torch.zeros((r.shape[0], span_az * span_el, spec.range_bins), dtype=r.dtype, device=dev)
+    grid[:, torch.as_tensor(cells[:, 0] * span_el + cells[:, 1], device=dev), :] = acc
+    e_az = _tensor(_np.angle_steering(spec.azimuth_bins, span_az) / len(cells), dev, torch.complex64)
+    e_el = _tensor(_np.angle_steering(spec.elevation_bins, span_el), dev, torch.complex64)
+    t = e_az @ grid.reshape(-1, span_az, span_el * spec.range_bins)  # B Az (Me R)
+    cube = e_el @ t.reshape(-1, spec.azimuth_bins, span_el, spec.range_bins)  # B Az El R
     return cube.abs().reshape(lead + tuple(cube.shape[-3:]))
 
 
