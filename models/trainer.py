@@ -115,11 +115,17 @@ def amp_dtype(setting: str, device: torch.device) -> torch.dtype | None:
     return torch.float16
 
 
-class _SkipSampler(Sampler[int]):
-    """Yields the indices of `inner` after skipping the first `skip` (resume in the middle of an epoch)."""
+class _ResumableSampler(Sampler[int]):
+    """The DistributedSampler's order for the current epoch, minus its first `skip` indices (a resume
+    in the middle of an epoch). It runs in the main process, so one persistent DataLoader serves all
+    epochs: `set_epoch` before iterating."""
 
-    def __init__(self, inner: Sampler[int], skip: int) -> None:
-        self.inner, self.skip = inner, skip
+    def __init__(self, inner: DistributedSampler) -> None:
+        self.inner, self.skip = inner, 0
+
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        self.inner.set_epoch(epoch)
+        self.skip = skip
 
     def __iter__(self) -> Iterator[int]:
         for i, idx in enumerate(self.inner):
@@ -127,7 +133,7 @@ class _SkipSampler(Sampler[int]):
                 yield idx
 
     def __len__(self) -> int:
-        return max(0, len(self.inner) - self.skip)  # type: ignore[arg-type]
+        return max(0, len(self.inner) - self.skip)
 
 
 def seed_everything(seed: int) -> None:
@@ -215,6 +221,8 @@ class Trainer:
         self.steps_per_epoch = len(self.sampler) // o.batch_size
         self.total_steps = self.steps_per_epoch * o.epochs
         self.step = 0
+        self._data_loader: DataLoader | None = None
+        self._resumable: _ResumableSampler | None = None
         self._csv_fields: list[str] | None = None
         self._tb = None
 
@@ -271,13 +279,17 @@ class Trainer:
 
     # ------------------------------------------------------------------------------- loop
     def _loader(self, epoch: int, skip_batches: int) -> DataLoader:
-        self.sampler.set_epoch(epoch)
-        sampler = _SkipSampler(self.sampler, skip_batches * self.config.optim.batch_size)
-        workers = self.config.train.num_workers
-        return DataLoader(self.dataset, batch_size=self.config.optim.batch_size, sampler=sampler,
-                          num_workers=workers, drop_last=True, pin_memory=self.device.type == "cuda",
-                          persistent_workers=False, worker_init_fn=_worker_init,
-                          prefetch_factor=4 if workers else None)
+        """The one DataLoader (workers persist across epochs), set to `epoch` after `skip_batches`."""
+        if self._data_loader is None:
+            workers = self.config.train.num_workers
+            self._resumable = _ResumableSampler(self.sampler)
+            self._data_loader = DataLoader(
+                self.dataset, batch_size=self.config.optim.batch_size, sampler=self._resumable,
+                num_workers=workers, drop_last=True, pin_memory=self.device.type == "cuda",
+                persistent_workers=workers > 0, worker_init_fn=_worker_init,
+                prefetch_factor=4 if workers else None)
+        self._resumable.set_epoch(epoch, skip_batches * self.config.optim.batch_size)
+        return self._data_loader
 
     def _set_lr(self, epoch: int) -> float:
         lr = self.config.optim.lr * self.config.optim.lr_factor(epoch)

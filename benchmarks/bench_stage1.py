@@ -1,0 +1,149 @@
+"""Stage-1 training step: the whole trainer step (data loading included) against the bare networks.
+
+For each preset (cpu, paper) in its own process (so peak memory is that preset's alone):
+- "trainer": `Trainer.fit` over N steps reading a dataset folder through `Stage1Dataset` (cubes made
+  from the IF samples in the DataLoader workers, as in a real run), seconds per step;
+- "bare": the same networks, losses and Adam steps written out by hand on one batch already in
+  memory, seconds per step;
+and the ratio trainer / bare (target <= 1.2: the loader and the loop must not be the bottleneck),
+plus the process's peak resident memory.
+
+    python benchmarks/bench_stage1.py [--data DIR] [--steps 6] [--presets cpu,paper] [--threads 2]
+
+Without --data a small dataset of random IF samples (the DSP cost does not depend on content) is
+written to a temporary folder.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def make_dataset(root: Path, n_samples: int = 16, n_views: int = 4) -> None:
+    import numpy as np
+
+    from rimr.dataset.shards import write_manifest, write_shard
+    from rimr.simulator.rig import load_rig
+
+    rig = load_rig("3drimr-2snap")
+    rng = np.random.default_rng(0)
+    h, w = rig.camera.height, rig.camera.width
+    shape = (n_samples, n_views, rig.num_antennas, rig.chirp.num_samples)
+    depth = np.zeros((n_samples, n_views, h, w), np.float32)
+    depth[..., h // 3: h // 2, w // 4: 3 * w // 4] = 5.0
+    arrays = {"radar/if": ((rng.normal(size=shape) + 1j * rng.normal(size=shape)) * 1e-6).astype(np.complex64),
+              "radar/antennas": rig.virtual_positions_m.astype(np.float32),
+              "radar/tx": rig.tx_positions_m.astype(np.float32), "radar/rx": rig.rx_positions_m.astype(np.float32),
+              "camera/depth": depth, "camera/intrinsics": rig.camera.intrinsics.astype(np.float32),
+              "pose/sensor_to_world": np.tile(rig.views.poses().astype(np.float32), (n_samples, 1, 1, 1)),
+              "object/box": np.zeros((n_samples, 7), np.float32)}
+    root.mkdir(parents=True, exist_ok=True)
+    digest = write_shard(root / "shard-00000.h5", arrays, {"rig": rig.to_json()})
+    write_manifest(root, [{"file": "shard-00000.h5", "num_samples": n_samples, "sha256": digest}],
+                   config_hash="bench", split=["train"] * n_samples)
+
+
+def bare_step_seconds(trainer, batch, steps: int) -> float:
+    """The networks' forward + backward + Adam steps on one in-memory batch, no trainer, no loader."""
+    import torch
+    import torch.nn.functional as F
+
+    task, G, D = trainer.task, trainer.bare["G"], trainer.bare["D"]
+    optG, optD = trainer.optimizers["G"], trainer.optimizers["D"]
+    cfg = task.cfg
+    cube = task.prepare_cube(batch["cube"])
+    real = (F.interpolate(batch["depth"][:, None], size=task.out_size, mode="nearest-exact")
+            / cfg.max_depth_m).clamp(0, 1)
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        fake = G(cube)
+        optD.zero_grad(set_to_none=True)
+        pr, pf = D(cube, real), D(cube, fake.detach())
+        (0.5 * (F.mse_loss(pr, torch.ones_like(pr)) + F.mse_loss(pf, torch.zeros_like(pf)))).backward()
+        optD.step()
+        D.requires_grad_(False)
+        optG.zero_grad(set_to_none=True)
+        p = D(cube, fake)
+        loss = cfg.gan_weight * F.mse_loss(p, torch.ones_like(p)) + cfg.l1_weight * F.l1_loss(fake, real)
+        if task.perceptual.net is not None:
+            loss = loss + cfg.perceptual_weight * task.perceptual(fake, real)
+        loss.backward()
+        optG.step()
+        D.requires_grad_(True)
+        times.append(time.perf_counter() - t0)
+    return sorted(times)[len(times) // 2]
+
+
+def run_one(preset: str, data: Path, steps: int, workers: int) -> dict:
+    import torch
+
+    from rimr.cli.stage1 import data_info_of
+    from rimr.dataset.stage1 import Stage1Dataset
+    from rimr.models.config import load_config
+    from rimr.models.stage1 import build_task
+    from rimr.models.trainer import Trainer
+
+    cfg = load_config(preset, ["train.device=cpu", f"train.num_workers={workers}", "train.image_every=0",
+                               "train.log_every=1000", "train.checkpoint_every=100000"], stage="stage1")
+    ds = Stage1Dataset(data, split="train")
+    with tempfile.TemporaryDirectory() as run:
+        tr = Trainer(cfg, ds, run, build_task, data_info=data_info_of(ds, data, "train"))
+        warm = 1 if preset == "paper" else 2
+        tr.fit(max_steps=warm)  # first steps allocate and warm up
+        t0 = time.perf_counter()
+        tr.fit(max_steps=warm + steps)
+        trainer_s = (time.perf_counter() - t0) / steps
+        batch = next(iter(tr._loader(0, 0)))
+        bare_s = bare_step_seconds(tr, batch, steps)
+        t0 = time.perf_counter()
+        for _ in tr._loader(1, 0):
+            pass
+        load_s = (time.perf_counter() - t0) / tr.steps_per_epoch
+    return {"preset": preset, "batch": cfg.optim.batch_size, "threads": torch.get_num_threads(), "workers": workers,
+            "trainer_s_per_step": trainer_s, "bare_s_per_step": bare_s, "ratio": trainer_s / bare_s,
+            "loader_only_s_per_batch": load_s, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--steps", type=int, default=6)
+    ap.add_argument("--presets", default="cpu,paper")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.one:
+        import torch
+        torch.set_num_threads(args.threads)
+        print(json.dumps(run_one(args.one, args.data, args.steps, args.workers)))
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        data = args.data or Path(tmp) / "data"
+        if args.data is None:
+            make_dataset(data)
+        rows = []
+        for preset in args.presets.split(","):
+            env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+            out = subprocess.run([sys.executable, __file__, "--one", preset, "--data", str(data), "--steps",
+                                  str(args.steps), "--threads", str(args.threads), "--workers", str(args.workers)],
+                                 check=True, capture_output=True, text=True, env=env)
+            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print("| preset | batch | threads | loader workers | trainer step (s) | bare step (s) | ratio | loader alone (s/batch) | peak RSS (MiB) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['preset']} | {r['batch']} | {r['threads']} | {r['workers']} | {r['trainer_s_per_step']:.3f} | "
+              f"{r['bare_s_per_step']:.3f} | {r['ratio']:.2f} | {r['loader_only_s_per_batch']:.3f} | "
+              f"{r['peak_rss_mib']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
