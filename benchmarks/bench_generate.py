@@ -44,15 +44,18 @@ def _one_case(meshes: str, workers: int, quality: str, orientations: int) -> dic
         dt = time.perf_counter() - t0
         size = sum(p.stat().st_size for p in Path(out).glob("shard-*.h5"))
     n_views = config.rig.views.count
-    self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    self_kb, child_kb = me.ru_maxrss, kids.ru_maxrss
+    cpu = me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
     return {"samples": config.num_samples, "seconds": dt, "samples_per_s": config.num_samples / dt,
+            "cpu_s_per_sample": cpu / config.num_samples,
             "bytes_per_view": size / (config.num_samples * n_views),
             "peak_worker_mb": (child_kb if workers > 1 else self_kb) / 1024.0, "parent_mb": self_kb / 1024.0}
 
 
 def _breakdown(meshes: str, quality: str) -> dict:
-    """Time each stage of one sample of every mesh (the pipeline of simulator/sample.py, stage by stage)."""
+    """CPU time (all threads of this process) of each stage of one sample of every mesh, the pipeline of
+    simulator/sample.py stage by stage; CPU time, unlike wall time, does not grow when others share the cores."""
     import dataclasses
 
     import numpy as np
@@ -70,36 +73,36 @@ def _breakdown(meshes: str, quality: str) -> dict:
     t = dict.fromkeys(("load", "scene+bvh", "trace", "if", "noise", "depth", "gt"), 0.0)
     paths_per_view = []
     for m, entry in enumerate(config.meshes):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         asset = meshio.load_mesh(entry.path, name=entry.name, **entry.hints)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         scene, _ = build_scene(scen, asset, sample_seed(config.config_hash, m), rig, orientation=0)
         caster = get_backend("embree").build(scene)
         dcaster = camera.depth_caster(scene, "embree")
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         t["load"] += t1 - t0
         t["scene+bvh"] += t2 - t1
         rng = np.random.default_rng(m)
         for v, pose in enumerate(poses):
-            a = time.perf_counter()
+            a = time.process_time()
             paths = trace_paths(scene, rig, pose, dataclasses.replace(settings, seed=v), backend=caster)
-            b = time.perf_counter()
+            b = time.process_time()
             x = synthesize_if(paths, rig)
-            c = time.perf_counter()
+            c = time.process_time()
             add_thermal_noise(x, rig, rng)
-            d = time.perf_counter()
+            d = time.process_time()
             camera.render_depth(scene, rig, pose, backend=dcaster)
-            e = time.perf_counter()
+            e = time.process_time()
             t["trace"] += b - a
             t["if"] += c - b
             t["noise"] += d - c
             t["depth"] += e - d
             paths_per_view.append(len(paths))
-        a = time.perf_counter()
+        a = time.process_time()
         target = scene.by_id(scene.target_ids[0])
         camera.object_points(target, config.gt_points, rng)
         camera.object_box(target)
-        t["gt"] += time.perf_counter() - a
+        t["gt"] += time.process_time() - a
     n = len(config.meshes)
     return {"per_sample_s": {k: v / n for k, v in t.items()}, "paths_per_view_median": float(np.median(paths_per_view)),
             "paths_per_view_max": int(np.max(paths_per_view)), "meshes": n}
@@ -120,7 +123,8 @@ def main() -> None:
         print(json.dumps(_breakdown(args.breakdown, args.quality)))
         return
     print(f"quality {args.quality}, {args.orientations} orientation(s) per mesh, rig 3drimr-2snap, scenario cars, "
-          f"{os.cpu_count()} CPUs")
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} (other processes share the cores: "
+          "compare CPU-s, and wall times only within one run)")
     for label, folder in MESH_SETS.items():
         if not folder.is_dir():
             print(f"{label}: {folder} not present, skipped")
@@ -129,7 +133,7 @@ def main() -> None:
         out = subprocess.run(base + ["--breakdown", str(folder)], capture_output=True, text=True, check=True)
         bd = json.loads(out.stdout.strip().splitlines()[-1])
         stages = ", ".join(f"{k} {v:.3f}" for k, v in bd["per_sample_s"].items())
-        print(f"{label} cars ({bd['meshes']} meshes): one worker, per sample [s]: {stages}; paths per view "
+        print(f"{label} cars ({bd['meshes']} meshes): one worker, CPU-s per sample: {stages}; paths per view "
               f"median {bd['paths_per_view_median']:.0f}, max {bd['paths_per_view_max']}")
         rates = {}
         for w in args.workers:
@@ -137,7 +141,8 @@ def main() -> None:
             r = json.loads(out.stdout.strip().splitlines()[-1])
             rates[w] = r["samples_per_s"]
             print(f"  {w} worker(s): {r['samples']} samples in {r['seconds']:.1f} s = {r['samples_per_s']:.3f} "
-                  f"samples/s ({1.0 / r['samples_per_s']:.2f} s per four-view sample), "
+                  f"samples/s ({1.0 / r['samples_per_s']:.2f} s wall, {r['cpu_s_per_sample']:.2f} CPU-s per "
+                  f"four-view sample incl. start-up), "
                   f"{r['bytes_per_view'] / 1024:.1f} KB per view, peak {r['peak_worker_mb']:.0f} MB per worker")
         if 1 in rates and 2 in rates:
             print(f"  speed-up 2 vs 1 workers: {rates[2] / rates[1]:.2f}x")

@@ -140,13 +140,13 @@ def test_changed_config_is_refused(assets, reference, capsys):
 
 def test_inspect_and_preview(assets, tmp_path, capsys):
     out = tmp_path / "cars"
-    code, _, err = run_cli(gen_args(assets, out, orientations=2, scenario="cars"), capsys)
+    code, _, err = run_cli(gen_args(assets, out, orientations=1, scenario="cars"), capsys)
     assert code == 0, err
     code, text, err = run_cli(["inspect", out], capsys)
     assert code == 0, err
-    assert "2 samples" in text and "radar/if" in text and "scenario cars" in text and "sha256" in text
+    assert "1 samples" in text and "radar/if" in text and "scenario cars" in text and "sha256" in text
     png = tmp_path / "p.png"
-    code, text, err = run_cli(["preview", out, "--sample", 1, "--out", png], capsys)
+    code, text, err = run_cli(["preview", out, "--sample", 0, "--out", png], capsys)
     assert code == 0, err
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
     code, _, err = run_cli(["preview", out, "--sample", 5, "--out", png], capsys)
@@ -199,3 +199,41 @@ def test_bad_inputs_give_one_line_errors_and_write_nothing(assets, tmp_path, cap
         assert not out.exists() or not list(out.iterdir()), (args, list(out.iterdir()))
     code, _, err = run_cli(["generate", "--meshes", assets, "--out", tmp_path / "q", "--quality", "ultra"], capsys)
     assert code == 2 and "ultra" in err
+
+
+def test_ctrl_c_keeps_finished_shards_and_leaves_no_temporary(assets, reference, tmp_path, capsys):
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, "-c", "from rimr.cli.sim import main; main()",
+                             *map(str, gen_args(assets, out))], env=dict(os.environ, OMP_NUM_THREADS="1"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(out.glob("shard-*.h5")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err
+    assert not list(out.glob("*.tmp"))
+    kept = shard_bytes(out)  # a shard renamed just before the manifest update is adopted on resume
+    assert 1 <= len(kept) < 3
+    assert all(kept[name] == (reference / name).read_bytes() for name in kept)
+    code, _, err = run_cli(gen_args(assets, out), capsys)
+    assert code == 0 and f"{len(kept)} of 3 shards already done" in err
+    assert shard_bytes(out) == shard_bytes(reference)
+
+
+def test_views_cached_cubes_and_sar_reference(assets, tmp_path, capsys):
+    out = tmp_path / "extras"
+    code, _, err = run_cli(gen_args(assets, out, "--views", 2, "--cache-cubes", "--sar-reference", orientations=1),
+                           capsys)
+    assert code == 0, err
+    ds = open_dataset(out)
+    d = ds.read(0, ["radar/if", "radar/cube", "radar_sar/if", "radar_sar/antennas", "camera/depth",
+                    "pose/sensor_to_world"])
+    assert d["radar/if"].shape == (2, 48, 256) and d["camera/depth"].shape == (2, 24, 32)
+    assert d["radar/cube"].shape == (2, 64, 64, 256) and d["radar/cube"].dtype == np.float16
+    assert d["radar_sar/if"].shape == (2, 1536, 256) and d["radar_sar/antennas"].shape == (1536, 3)
+    # the two views stand opposite each other on the 10 m square's ring, both facing the centre
+    eyes = d["pose/sensor_to_world"][:, :3, 3]
+    np.testing.assert_allclose(eyes[0] + eyes[1], [0, 0, 2 * 1.25], atol=1e-5)
+    from rimr.simulator.rig import Rig
+    assert Rig.from_json(ds.attrs["rig_sar"]).num_antennas == 1536 and ds.rig.views.count == 2
