@@ -160,16 +160,29 @@ def test_same_inputs_same_bytes_and_speckle_is_shared_between_views():
     diffuse = TraceSettings(angular_step_deg=0.1, az_fov_deg=(-15, 15), el_fov_deg=(-15, 15),
                             power_floor_db=None, diffuse_fraction=1.0)
     other = look_at([0.0, 0.8, 1.2], [4.0, 0.0, 1.0])
-    to_obj = np.linalg.inv(scene.objects[0].pose)
     phases = []
     for pose in (POSE, other):
         paths = trace_paths(scene, RIG, pose, diffuse)
-        cell = np.floor(transform_points(to_obj, transform_points(pose, paths.last_m)) / 0.005).astype(int)
+        cell = np.floor(transform_points(pose, paths.last_m) / diffuse.speckle_cell_m).astype(int)
         phases.append({(t, *c): ph for t, c, ph in zip(paths.triangle_id, cell, np.angle(paths.amplitude))})
     shared = set(phases[0]) & set(phases[1])
     assert len(shared) > 20
     diff = np.array([np.angle(np.exp(1j * (phases[0][k] - phases[1][k]))) for k in shared])
     assert np.max(np.abs(diff)) < 1e-9
+
+
+def test_thread_count_does_not_change_the_bytes(monkeypatch):
+    box = SceneObject(0, "box", (box_part("body", (4.0, 1.8, 1.4), "metal", (0, 0, 0.7)),))
+    scene = Scene((box, make_ground(1000, "asphalt", (24, 24))))
+    pose = look_at([5.0, 0, 1.25], [0, 0, 1.25])
+    settings = TraceSettings(angular_step_deg=0.25, az_fov_deg=(-30, 30), el_fov_deg=(-30, 20))
+    runs = []
+    for threads in ("1", "2"):
+        monkeypatch.setenv("RIMR_RAY_THREADS", threads)
+        runs.append(trace_paths(scene, RIG, pose, settings))
+    assert len(runs[0]) > 2 * 32768 // 4  # several ray blocks
+    for field in ("first_m", "last_m", "interior_m", "amplitude", "triangle_id", "bounces"):
+        assert getattr(runs[0], field).tobytes() == getattr(runs[1], field).tobytes()
 
 
 def test_settings_presets_and_validation():

@@ -11,7 +11,7 @@ reports them identically.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -24,30 +24,39 @@ log = logging.getLogger(__name__)
 BACKENDS = ("embree", "mitsuba")
 
 
-@dataclass(frozen=True)
 class RayHits:
-    """Closest hits of N rays (world frame)."""
+    """Closest hits of N rays (world frame). Provenance and normals are gathered on first use."""
 
-    t: np.ndarray  #: [N] float64 hit distance along the unit direction [m]; inf = miss
-    triangle: np.ndarray  #: [N] int64 global triangle index into scene.soup; -1 = miss
-    object_id: np.ndarray  #: [N] int32; -1 = miss
-    local_triangle: np.ndarray  #: [N] int64 triangle index within its object; -1 = miss
-    normal: np.ndarray  #: [N, 3] unit face normal (winding order); 0 where missed
-
-    @property
-    def hit(self) -> np.ndarray:
-        return self.triangle >= 0
+    def __init__(self, scene: Scene, t: np.ndarray, triangle: np.ndarray) -> None:
+        tri = np.asarray(triangle, np.int64)
+        self.scene = scene
+        self.hit = tri >= 0  #: [N] bool
+        self.triangle = tri  #: [N] int64 global triangle index into scene.soup; -1 = miss
+        self.t = np.where(self.hit, np.asarray(t, np.float64), np.inf)  #: [N] distance [m]; inf = miss
 
     @classmethod
     def from_triangles(cls, scene: Scene, t: np.ndarray, triangle: np.ndarray) -> "RayHits":
-        soup = scene.soup
-        tri = np.asarray(triangle, np.int64)
-        hit = tri >= 0
-        safe = np.where(hit, tri, 0)
-        t = np.where(hit, np.asarray(t, np.float64), np.inf)
-        return cls(t, np.where(hit, tri, -1), np.where(hit, soup.object_id[safe], -1).astype(np.int32),
-                   np.where(hit, soup.local_triangle[safe], -1),
-                   np.where(hit[:, None], soup.normals[safe], 0.0))
+        return cls(scene, t, triangle)
+
+    def _gather(self, table: np.ndarray, fill) -> np.ndarray:
+        out = np.full((len(self.triangle),) + table.shape[1:], fill, table.dtype)
+        out[self.hit] = table[self.triangle[self.hit]]
+        return out
+
+    @cached_property
+    def object_id(self) -> np.ndarray:
+        """[N] int32; -1 = miss."""
+        return self._gather(self.scene.soup.object_id, -1)
+
+    @cached_property
+    def local_triangle(self) -> np.ndarray:
+        """[N] int64 triangle index within its object; -1 = miss."""
+        return self._gather(self.scene.soup.local_triangle, -1)
+
+    @cached_property
+    def normal(self) -> np.ndarray:
+        """[N, 3] unit face normal (winding order); 0 where missed."""
+        return self._gather(self.scene.soup.normals, 0.0)
 
 
 class RayCaster(Protocol):

@@ -2,7 +2,7 @@
 
 The whole scene is one triangle geometry, so Embree's primID is the global triangle index of
 `scene.soup`. embreex releases the GIL inside `run`, so large batches are split over threads.
-Embree works in float32: distances are good to ~1e-6 relative.
+Embree traverses in float32; hit distances are recomputed in float64 from the hit triangle's plane.
 """
 from __future__ import annotations
 
@@ -41,6 +41,8 @@ class EmbreeCaster:
     """Embree scene of one `Scene`; build once, query for every view."""
 
     name = "embree"
+    #: the tracer runs blocks of this many rays on its threads (numpy and embreex release the GIL)
+    block_rays = 32768
 
     def __init__(self, scene: Scene, threads: int | None = None) -> None:
         try:
@@ -59,16 +61,15 @@ class EmbreeCaster:
         o = np.ascontiguousarray(origins, np.float32)
         d = np.ascontiguousarray(directions, np.float32)
         n = len(o)
-        if tmax is None:
-            far = np.full(n, _FAR, np.float32)
-        else:
-            far = np.ascontiguousarray(np.broadcast_to(np.asarray(tmax, np.float32), (n,)))
+        # a fresh array: Embree writes hit distances into it
+        far = np.full(n, _FAR, np.float32) if tmax is None else \
+            np.array(np.broadcast_to(np.asarray(tmax, np.float32), (n,)), np.float32)
         if query == "OCCLUDED":
             def call(a, b):
-                return self._scene.run(o[a:b], d[a:b], dists=far[a:b].copy(), query="OCCLUDED")
-        else:
+                return self._scene.run(o[a:b], d[a:b], dists=far[a:b], query="OCCLUDED")
+        else:  # primID only: embreex's full output (u, v, Ng, tfar, ...) costs as much as the traversal
             def call(a, b):
-                return self._scene.run(o[a:b], d[a:b], dists=far[a:b].copy(), output=1)
+                return self._scene.run(o[a:b], d[a:b], dists=far[a:b])
         chunks = min(self.threads, max(1, n // MIN_RAYS_PER_THREAD))
         if chunks <= 1 or self._pool is None:
             return [call(0, n)]
@@ -76,12 +77,20 @@ class EmbreeCaster:
         return list(self._pool.map(call, edges[:-1], edges[1:]))
 
     def intersect(self, origins, directions, tmax=None) -> RayHits:
-        parts = self._run(origins, directions, tmax, "INTERSECT")
-        prim = np.concatenate([p["primID"] for p in parts]).astype(np.int64)
-        geom = np.concatenate([p["geomID"] for p in parts])
-        t = np.concatenate([p["tfar"] for p in parts]).astype(np.float64)
-        prim = np.where(geom >= 0, prim, -1)
-        return RayHits.from_triangles(self.scene, t, prim)
+        prim = np.concatenate(self._run(origins, directions, tmax, "INTERSECT")).astype(np.int64)
+        # the distance to the hit triangle's plane, in float64 from the scene's own vertices
+        hit = np.nonzero(prim >= 0)[0]
+        tri = prim[hit]
+        normal = self.scene.soup.normals[tri]
+        d = np.asarray(directions, float)[hit]
+        dn = np.einsum("ij,ij->i", d, normal)
+        t_hit = np.einsum("ij,ij->i", self.scene.soup.triangles[tri, 0] - np.asarray(origins, float)[hit],
+                          normal) / np.where(dn == 0, 1.0, dn)
+        edge_on = (dn == 0) | ~(t_hit >= 0)  # a ray lying in the triangle's plane: count as a miss
+        prim[hit[edge_on]] = -1
+        t = np.full(len(prim), np.inf)
+        t[hit] = t_hit
+        return RayHits(self.scene, t, prim)
 
     def occluded(self, origins, directions, tmax) -> np.ndarray:
         parts = self._run(origins, directions, tmax, "OCCLUDED")

@@ -69,6 +69,8 @@ class MitsubaCaster:
     """Mitsuba scene of one `Scene`."""
 
     name = "mitsuba"
+    #: the tracer hands Mitsuba all rays at once (each call is a kernel launch)
+    block_rays = 1 << 30
 
     def __init__(self, scene: Scene) -> None:
         self.variant = select_variant()
