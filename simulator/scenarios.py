@@ -152,14 +152,13 @@ def _object_parts(config: ScenarioConfig, asset: MeshAsset) -> tuple[Part, ...]:
     return tuple(parts)
 
 
-def _flag_robot(config: ScenarioConfig) -> MeshAsset:
+def _flag_robot(config: ScenarioConfig, rng: np.random.Generator) -> MeshAsset:
     try:
-        from .lbox import make_flag_robot
+        from .lbox import FLAG_ROBOT_MATERIALS, make_flag_robot
     except ImportError as exc:
         raise RimrError(f"scenario {config.name}: the flag robot asset is not available ({exc})") from None
-    return from_trimesh(make_flag_robot(), name="flag-robot", category="generic",
-                        material=config.distractor_material,
-                        materials={"flag": "cardboard", "wheel": "rubber", "tire": "rubber"})
+    return from_trimesh(make_flag_robot(rng), name="flag-robot", category="generic",
+                        material=config.distractor_material, materials=FLAG_ROBOT_MATERIALS)
 
 
 def build_scene(config: ScenarioConfig, asset: MeshAsset, seed: int, rig: Rig,
@@ -178,7 +177,7 @@ def build_scene(config: ScenarioConfig, asset: MeshAsset, seed: int, rig: Rig,
     pose = yaw_pose(yaw, (cx + dx, cy + dy, 0.0))
     objects = [SceneObject(TARGET_ID, asset.name, _object_parts(config, asset), pose, "object", asset.category)]
     if config.distractor:
-        robot = _flag_robot(config)
+        robot = _flag_robot(config, rng)
         ext = asset.extents_m
         clear = 0.5 * math.hypot(ext[0], ext[1]) + 0.5 * math.hypot(*robot.extents_m[:2])
         lo, hi = max(config.distractor_radius_m[0], clear), max(config.distractor_radius_m[1], clear)

@@ -216,3 +216,25 @@ def test_scenarios_build_deterministic_scenes():
     assert free.ids("ground") == ()
     with pytest.raises(RimrError, match="unknown key"):
         load_scenario("cars", {"gravity": 9.8})
+
+
+def test_lbox_lab_has_walls_floor_and_a_flag_robot_that_moves():
+    from rimr.simulator.meshio import from_trimesh
+    from rimr.simulator.scenarios import CLUTTER_ID0, build_scene, load_scenario
+    lbox = pytest.importorskip("rimr.simulator.lbox", reason="L-box assets not written yet")
+    asset = from_trimesh(lbox.make_lbox(), name="lbox", category="lbox", material="cardboard")
+    rig = load_rig("3drimr-2snap")
+    cfg = load_scenario("lbox-lab")
+    scenes = [build_scene(cfg, asset, seed, rig)[0] for seed in (1, 2)]
+    for scene in scenes:
+        assert len(scene.ids("wall")) == 4 and len(scene.ids("ground")) == 1
+        robot = scene.by_id(CLUTTER_ID0)
+        assert robot.role == "clutter" and {p.material for p in robot.parts} >= {"metal", "cardboard"}
+        assert np.hypot(*robot.pose[:2, 3]) >= cfg.distractor_radius_m[0] - 1e-9
+        assert {p.material for p in scene.by_id(0).parts} == {"cardboard"}
+    assert not np.allclose(scenes[0].by_id(CLUTTER_ID0).pose, scenes[1].by_id(CLUTTER_ID0).pose)
+    # the robot shows up in the radar returns of some view (a distractor, not ground truth)
+    scene = scenes[0]
+    seen = [np.any(trace_paths(scene, RIG, pose, TraceSettings(angular_step_deg=0.5, max_bounces=1)).object_id
+                   == CLUTTER_ID0) for pose in rig.views.poses()]
+    assert any(seen)
