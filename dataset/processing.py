@@ -30,7 +30,7 @@ from rimr.simulator.constants import SPEED_OF_LIGHT_M_PER_S
 from rimr.simulator.rig import Rig
 
 
-def window(name: str, n: int) -> np.ndarray:
+def make_window(name: str, n: int) -> np.ndarray:
     """Symmetric window [n] (float64) scaled to unit sum: 'hann', 'hamming', 'blackman' or 'rect'."""
     makers = {"hann": np.hanning, "hamming": np.hamming, "blackman": np.blackman, "rect": np.ones}
     if name not in makers:
@@ -39,14 +39,14 @@ def window(name: str, n: int) -> np.ndarray:
     return w / w.sum()
 
 
-def range_fft(if_samples: np.ndarray, window_name: str = "hann", n_fft: int | None = None,
+def range_fft(if_samples: np.ndarray, window: str = "hann", n_fft: int | None = None,
               axis: int = -1) -> np.ndarray:
     """Windowed range FFT along `axis`: IF [..., N, ...] -> complex128 [..., n_fft, ...] (n_fft >= N)."""
     x = np.asarray(if_samples)
     n = x.shape[axis]
     shape = [1] * x.ndim
     shape[axis] = n
-    return np.fft.fft(x * window(window_name, n).reshape(shape), n=n_fft, axis=axis)
+    return np.fft.fft(x * make_window(window, n).reshape(shape), n=n_fft, axis=axis)
 
 
 def range_axis_m(rig: Rig, n_fft: int | None = None) -> np.ndarray:

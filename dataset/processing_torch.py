@@ -21,22 +21,19 @@ def _tensor(a: np.ndarray, device=None, dtype=torch.float32) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
 
 
-def window(name: str, n: int, device=None) -> torch.Tensor:
-    """Symmetric window [n] float32, unit sum (identical to `processing.window`)."""
-    return _tensor(_np.window(name, n), device)
+def make_window(name: str, n: int, device=None) -> torch.Tensor:
+    """Symmetric window [n] float32, unit sum (identical to `processing.make_window`)."""
+    return _tensor(_np.make_window(name, n), device)
 
 
-def range_fft(if_samples: torch.Tensor, window_name: str = "hann", n_fft: int | None = None,
+def range_fft(if_samples: torch.Tensor, window: str = "hann", n_fft: int | None = None,
               axis: int = -1) -> torch.Tensor:
     """Windowed range FFT along `axis`: complex [..., N, ...] -> complex64 [..., n_fft, ...]."""
-    x = torch.as_tensor(if_samples)
-    if not x.is_complex():
-        x = x.to(torch.complex64)
-    x = x.to(torch.complex64)
+    x = torch.as_tensor(if_samples).to(torch.complex64)
     n = x.shape[axis]
     shape = [1] * x.ndim
     shape[axis] = n
-    w = window(window_name, n, x.device).reshape(shape)
+    w = make_window(window, n, x.device).reshape(shape)
     return torch.fft.fft(x * w, n=n_fft, dim=axis)
 
 
