@@ -245,8 +245,11 @@ def read_manifest(root: str | Path, name: str = MANIFEST_NAME) -> dict[str, Any]
     if not Path(root).is_dir():
         raise RimrError(f"{root}: dataset folder not found")
     if not path.is_file():
-        raise RimrError(f"{path}: manifest not found (not a rimr dataset folder, or generation "
-                        "has not finished a shard yet)")
+        parts = sorted(p.name for p in Path(root).glob("manifest.part-*.json"))
+        if name == MANIFEST_NAME and parts:
+            raise RimrError(f"{path}: not found, the folder holds parts of a split run ({', '.join(parts[:3])}"
+                            f"{' ...' if len(parts) > 3 else ''}); join them with `rimr-sim merge`")
+        raise RimrError(f"{path}: manifest not found (not a rimr dataset folder)")
     try:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

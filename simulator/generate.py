@@ -13,6 +13,8 @@ and rerunning the same command skips the finished ones. A folder made with anoth
 refused.
 """
 
+import contextlib
+import fcntl
 import json
 import logging
 import multiprocessing as mp
@@ -211,16 +213,38 @@ def run_plan(plan: Plan, *, workers: int = 1, factory: Callable[[GenerateConfig]
              progress: Callable[[int], None] | None = None) -> list[Path]:
     """Make the shards still to do. `factory(config)` returns the per-sample function g -> arrays
     (default: `sample.make_sample_fn`); `progress(n)` is called after each finished sample."""
-    from rimr.dataset.shards import write_shard
-
     if factory is None:
         from .sample import make_sample_fn as factory
     if not isinstance(workers, int) or workers < 1:
         raise RimrError(f"generate: --workers must be a positive integer, got {workers!r}")
-    cfg = plan.config
     plan.out.mkdir(parents=True, exist_ok=True)
-    for stale in plan.out.glob("shard-*.h5.*.tmp"):  # left by a killed run
-        stale.unlink(missing_ok=True)
+    with _part_lock(plan):
+        return _run_locked(plan, workers, factory, progress)
+
+
+@contextlib.contextmanager
+def _part_lock(plan: Plan) -> Iterator[None]:
+    """Refuse a second run on the same part of the same folder; the OS drops the lock if we die."""
+    path = plan.out / f".lock-{plan.shard_index}-of-{plan.num_shards}"
+    fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise RimrError(f"{plan.out}: another generate run is writing this part of the dataset") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _run_locked(plan: Plan, workers: int, factory: Callable[[GenerateConfig], SampleFn],
+                progress: Callable[[int], None] | None) -> list[Path]:
+    from rimr.dataset.shards import write_shard
+
+    cfg = plan.config
+    for j in plan.shards:  # temporaries of this part left by a killed run (other parts may be running)
+        for stale in plan.out.glob(f"{shard_file(j)}.*.tmp"):
+            stale.unlink(missing_ok=True)
     _write_plan_manifest(plan)
     todo = plan.todo
     samples = [g for j in todo for g in cfg.shard_range(j)]

@@ -96,6 +96,8 @@ def test_same_bytes_for_two_workers_and_split_runs_merged(assets, reference, tmp
         assert code == 0, err
         assert (tmp_path / f"part{i}" / f"manifest.part-{i}-of-2.json").is_file()
     assert sorted(shard_bytes(tmp_path / "part0")) == ["shard-00000.h5", "shard-00002.h5"]
+    code, _, err = run_cli(["inspect", tmp_path / "part0"], capsys)
+    assert code == 2 and "join them with `rimr-sim merge`" in err
     code, out, err = run_cli(["merge", tmp_path / "part0", tmp_path / "part1", "--out", tmp_path / "merged"], capsys)
     assert code == 0, err
     assert "merged 3 shards, 6 samples" in out
@@ -237,3 +239,19 @@ def test_views_cached_cubes_and_sar_reference(assets, tmp_path, capsys):
     np.testing.assert_allclose(eyes[0] + eyes[1], [0, 0, 2 * 1.25], atol=1e-5)
     from rimr.simulator.rig import Rig
     assert Rig.from_json(ds.attrs["rig_sar"]).num_antennas == 1536 and ds.rig.views.count == 2
+
+
+def test_a_second_run_on_the_same_part_is_refused(assets, reference):
+    import fcntl
+
+    from rimr.simulator.errors import RimrError
+    from rimr.simulator.generate import build_config, plan_run, run_plan
+
+    config = build_config([assets], orientations=6, rig=assets / "rig.toml", scenario="free-space",
+                          quality="draft", shard_size=2, test_fraction=0.5)
+    plan = plan_run(config, reference)
+    assert sorted(plan.done) == [0, 1, 2] and plan.todo == []  # same config as the CLI run: all done
+    with open(reference / ".lock-0-of-1", "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(RimrError, match="another generate run is writing"):
+            run_plan(plan)
