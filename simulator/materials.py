@@ -5,8 +5,9 @@ Values are typical 60 GHz figures (ITU-R P.2040 style fits eps' = a f^b, sigma =
 starting points, not measurements of any particular object.
 
 The scattering model the tracer uses per material (see `simulator/tracer.py`):
-- a specular lobe around the mirror direction, a Gaussian in the angle off the mirror direction with
-  standard deviation `lobe_width_rad` (surface slope roughness; never narrower than `MIN_LOBE_RAD`),
+- a specular lobe around the mirror direction: a von Mises-Fisher lobe (unit integral over the
+  sphere, close to a Gaussian in the angle off the mirror direction) of width `lobe_width_rad`
+  (the rms surface slope; never narrower than `MIN_LOBE_RAD`),
 - a weak diffuse (Lambertian) part carrying `diffuse_fraction` of the reflected power,
 - both scaled by the polarisation-averaged Fresnel power reflectance at the incidence angle.
 """
