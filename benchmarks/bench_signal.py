@@ -6,7 +6,7 @@ over antennas), so where it would take minutes it runs on an evenly spaced subse
 time is scaled to all antennas; the error is measured on that subset. Also times the radar cube
 (numpy and torch) and, with --big, one 1e6-path x 1536-antenna synthesis with its peak memory.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_signal.py [--big] [--quick]
+    OMP_NUM_THREADS=1 python benchmarks/bench_signal.py [--big | --big-only] [--quick]
 """
 from __future__ import annotations
 
@@ -99,9 +99,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--big", action="store_true", help="also run 1e6 paths x 1536 antennas")
     ap.add_argument("--quick", action="store_true", help="10k paths only")
+    ap.add_argument("--big-only", action="store_true",
+                    help="only the 1e6 x 1536 run, in a fresh process (its peak memory is its own)")
     ap.add_argument("--direct-antennas", type=int, default=8,
                     help="antennas the direct sum runs on (its time is scaled to all)")
     args = ap.parse_args()
+    if args.big_only:
+        bench_big()
+        return
     cases = [(10_000, "3drimr-2snap"), (10_000, "3drimr-sar")]
     if not args.quick:
         cases += [(100_000, "3drimr-2snap"), (100_000, "3drimr-sar")]
