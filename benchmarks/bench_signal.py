@@ -38,10 +38,14 @@ def random_paths(n: int, seed: int = 0) -> PathSet:
     return PathSet(first, last, interior, amp, np.zeros(n), np.arange(n), bounces)
 
 
-def _timed(fn):
-    t = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - t
+def _timed(fn, repeat: int = 1):
+    """(result, best wall time of `repeat` runs [s]); the best run is the least disturbed one."""
+    best = float("inf")
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return out, best
 
 
 def bench_if(cases, direct_antennas: int) -> None:
@@ -66,7 +70,8 @@ def bench_if(cases, direct_antennas: int) -> None:
 
 
 def bench_cube() -> None:
-    print("\nradar cube 64 x 64 x 256 from IF [A, 256] (+ Cartesian regrid 64 x 64 x 256), 1 thread")
+    print("\nradar cube 64 x 64 x 256 from IF [A, 256] (+ Cartesian regrid 64 x 64 x 256), 1 thread, "
+          "best of 3")
     torch.set_num_threads(1)
     print(f"{'rig':>14} {'batch':>5} {'numpy cube s':>12} {'torch cube s':>12} {'numpy cart s':>12} "
           f"{'torch cart s':>12}")
@@ -77,10 +82,10 @@ def bench_cube() -> None:
              ).astype(np.complex64)
         xt = torch.from_numpy(x)
         T.radar_cube(xt[:1], rig)  # warm-up
-        cube, t_np = _timed(lambda: P.radar_cube(x, rig))
-        cube_t, t_t = _timed(lambda: T.radar_cube(xt, rig))
-        _, c_np = _timed(lambda: P.cartesian_cube(cube, rig))
-        _, c_t = _timed(lambda: T.cartesian_cube(cube_t, rig))
+        cube, t_np = _timed(lambda: P.radar_cube(x, rig), 3)
+        cube_t, t_t = _timed(lambda: T.radar_cube(xt, rig), 3)
+        _, c_np = _timed(lambda: P.cartesian_cube(cube, rig), 3)
+        _, c_t = _timed(lambda: T.cartesian_cube(cube_t, rig), 3)
         print(f"{rig_name:>14} {batch:>5} {t_np:>12.3f} {t_t:>12.3f} {c_np:>12.3f} {c_t:>12.3f}", flush=True)
 
 
