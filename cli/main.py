@@ -40,6 +40,10 @@ train.add_command(stage2_train)
 predict.add_command(stage2_predict)
 evaluate.add_command(stage2_evaluate)
 
+from .reproduce import reproduce_command  # noqa: E402
+
+cli.add_command(reproduce_command)
+
 
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr", argv)

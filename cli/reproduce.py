@@ -1,0 +1,198 @@
+"""rimr reproduce cars|lbox: dataset -> Stage 1 -> Stage-1 predictions -> Stage-2 variants -> report.
+
+Each step runs one of the project's own commands in this process, so the pipeline is exactly what a
+user would type. A step is skipped when it finished before with the same arguments (the step's hash
+covers its arguments and the hashes of the steps it reads); an interrupted step resumes (generation
+from its manifest, training from its checkpoint); a step whose arguments changed is rerun from scratch.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import time
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+
+from rimr.simulator.errors import RimrError
+
+EXPERIMENTS = ("cars", "lbox")
+SCALES = ("smoke", "small", "paper")
+STATE_FILE = "steps.json"
+_REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_plan(experiment: str, scale: str) -> dict[str, Any]:
+    text = (resources.files("rimr.models") / "presets" / "reproduce.toml").read_text()
+    plans = tomllib.loads(text)
+    try:
+        return dict(plans[experiment][scale])
+    except KeyError:
+        raise KeyError(f"no reproduction plan {experiment}/{scale}; plans: "
+                       + ", ".join(f"{e}/{s}" for e in plans for s in plans[e])) from None
+
+
+def _resolve_meshes(value: str) -> Path:
+    for base in (Path.cwd(), _REPO_ROOT):
+        if (base / value).exists():
+            return (base / value).resolve()
+    raise RimrError(f"{value}: mesh folder not found (looked in {Path.cwd()} and {_REPO_ROOT}); pass --meshes")
+
+
+def _revision() -> str:
+    try:
+        rev = subprocess.run(["git", "-C", str(_REPO_ROOT), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(_REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return rev + (" (with uncommitted changes)" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        from importlib.metadata import version
+        return f"rimr {version('rimr')} (no git checkout)"
+
+
+def _machine() -> str:
+    import torch
+    dev = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "CPU only"
+    return f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {dev}"
+
+
+class Steps:
+    """The step ledger in OUT/steps.json: hash, seconds, outputs of every finished step."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / STATE_FILE
+        self.state: dict[str, dict] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        self.this_run: dict[str, dict] = {}
+
+    def _save(self) -> None:
+        tmp = self.path.with_name(STATE_FILE + ".tmp")
+        tmp.write_text(json.dumps(self.state, indent=1, sort_keys=True) + "\n")
+        tmp.replace(self.path)
+
+    def run(self, name: str, args: list[str], upstream: list[str], outputs: list[Path],
+            action: Callable[[bool], None]) -> str:
+        """Run `action(resume)` unless the step finished with this hash; returns the step hash."""
+        digest = hashlib.sha256(json.dumps([name, args, [self.state.get(u, {}).get("hash") for u in upstream]])
+                                .encode()).hexdigest()[:16]
+        done = self.state.get(name)
+        if done and done.get("hash") == digest and all(p.exists() for p in outputs):
+            click.echo(f"rimr reproduce: {name}: up to date, skipped", err=True)
+            self.this_run[name] = {"seconds": done.get("seconds", 0.0), "skipped": True}
+            return digest
+        resume = bool(done and done.get("hash") == digest and done.get("started"))
+        if done and done.get("hash") != digest:  # arguments changed: start this step afresh
+            for p in outputs:
+                if p.is_dir():
+                    shutil.rmtree(p)
+                elif p.exists():
+                    p.unlink()
+        self.state[name] = {"hash": digest, "started": True, "args": args}
+        self._save()
+        click.echo(f"rimr reproduce: {name}: {'resuming' if resume else 'running'}: {shlex.join(args)}", err=True)
+        t0 = time.perf_counter()
+        action(resume)
+        seconds = time.perf_counter() - t0 + (done.get("seconds", 0.0) if resume and done else 0.0)
+        self.state[name] = {"hash": digest, "finished": True, "seconds": seconds, "args": args}
+        self._save()
+        self.this_run[name] = {"seconds": seconds, "skipped": False}
+        return digest
+
+
+def _invoke(group: click.Group, args: list[str]) -> None:
+    group.main(args=args, prog_name=group.name or "rimr", standalone_mode=False)
+
+
+@click.command("reproduce")
+@click.argument("experiment", type=click.Choice(EXPERIMENTS))
+@click.option("--scale", type=click.Choice(SCALES), default="smoke", show_default=True,
+              help="smoke: minutes (CI); small: <= ~2 h on a 2-core CPU; paper: the paper's sizes (GPU).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Folder for data, runs and report.md.")
+@click.option("--meshes", default=None, help="Mesh folder [default: the plan's, e.g. assets/cars].")
+@click.option("--workers", type=int, default=2, show_default=True, help="Generation worker processes.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> None:
+    """Generate the dataset, train Stage 1, predict depth, train the Stage-2 variants, evaluate, report."""
+    from rimr.models.report import load_json, stage1_figure, write_report
+
+    from .main import cli as rimr_cli
+    from .sim import cli as sim_cli
+
+    plan = load_plan(experiment, scale)
+    mesh_dir = Path(meshes).resolve() if meshes else _resolve_meshes(plan["meshes"])
+    if not mesh_dir.exists():
+        raise RimrError(f"{mesh_dir}: mesh folder not found")
+    out = out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    steps = Steps(out)
+    command = shlex.join(["rimr", "reproduce", experiment, "--scale", scale, "--out", str(out)]
+                         + (["--meshes", meshes] if meshes else []) + ["--seed", str(seed)])
+    data, stage1, pred1 = out / "data", out / "stage1", out / "pred1"
+
+    gen = ["generate", "--meshes", str(mesh_dir), "--out", str(data), "--orientations", str(plan["orientations"]),
+           "--quality", plan["quality"], "--rig", plan["rig"], "--scenario", plan["scenario"], "--seed", str(seed),
+           "--workers", str(workers)]
+    gen += ["--split", plan["split"]] if "split" in plan else ["--test-fraction", str(plan["test_fraction"])]
+    steps.run("generate", gen, [], [data / "manifest.json"], lambda resume: _invoke(sim_cli, gen))
+
+    def train_args(stage: str, data_dir: Path, run: Path, extra: list[str]) -> list[str]:
+        args = ["train", stage, "--data", str(data_dir), "--out", str(run), "--config", plan[f"{stage}_config"]]
+        if plan[f"{stage}_steps"]:
+            args += ["--max-steps", str(plan[f"{stage}_steps"])]
+        for kv in plan[f"{stage}_set"] + ([f"train.device={device}"] if device != "auto" else []):
+            args += ["--set", kv]
+        return args + extra
+
+    def trainer(args: list[str], run: Path) -> Callable[[bool], None]:
+        def action(resume: bool) -> None:
+            resumable = resume and (run / "checkpoint.pt").is_file()
+            _invoke(rimr_cli, args + (["--resume"] if resumable else []))
+        return action
+
+    t1 = train_args("stage1", data, stage1, [])
+    steps.run("train-stage1", t1, ["generate"], [stage1 / "checkpoint.pt"], trainer(t1, stage1))
+    p1 = ["predict", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--out", str(pred1),
+          "--device", device]
+    steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _invoke(rimr_cli, p1))
+    e1 = ["evaluate", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--split", "test",
+          "--out", str(out / "eval1"), "--device", device]
+    if plan.get("eval_max_views"):
+        e1 += ["--max-items", str(plan["eval_max_views"])]
+    steps.run("evaluate-stage1", e1, ["train-stage1"], [out / "eval1" / "metrics.json"], lambda r: _invoke(rimr_cli, e1))
+
+    runs = []
+    for variant in plan["variants"]:
+        run = out / f"stage2-{variant}"
+        t2 = train_args("stage2", pred1, run, ["--variant", variant])
+        steps.run(f"train-stage2-{variant}", t2, ["predict-stage1"], [run / "checkpoint.pt"], trainer(t2, run))
+        runs.append(run)
+    e2 = ["evaluate", "stage2", *sum((["--checkpoint", str(r / "checkpoint.pt")] for r in runs), []),
+          "--data", str(pred1), "--split", "test", "--out", str(out / "eval2"), "--device", device]
+    steps.run("evaluate-stage2", e2, [f"train-stage2-{v}" for v in plan["variants"]] + ["predict-stage1"],
+              [out / "eval2" / "metrics.json"], lambda r: _invoke(rimr_cli, e2))
+
+    eval2 = load_json(out / "eval2" / "metrics.json")
+    best = min(plan["variants"], key=lambda v: eval2.get(v, {}).get("chamfer_m", {}).get("mean", float("inf")))
+    clouds = out / "clouds"
+    p2 = ["predict", "stage2", "--checkpoint", str(out / f"stage2-{best}" / "checkpoint.pt"), "--data", str(pred1),
+          "--split", "test", "--out", str(clouds), "--with-input", "--figures", "2", "--device", device]
+    steps.run("predict-stage2", p2, ["evaluate-stage2"], [clouds], lambda r: _invoke(rimr_cli, p2))
+    fig1 = out / "figures" / "stage1.png"
+    steps.run("figures", [str(fig1)], ["predict-stage1"], [fig1], lambda r: stage1_figure(data, pred1, fig1))
+
+    figures = {"Stage 1: radar input | Stage-1 output | ground truth": [fig1] if fig1.exists() else [],
+               f"Stage 2 ({best}): input | output | ground truth": sorted(clouds.glob("*.png"))}
+    report = write_report(out, experiment=experiment, scale=scale, command=command, revision=_revision(),
+                          steps=steps.this_run,
+                          eval1=load_json(out / "eval1" / "metrics.json"), eval2=eval2, figures=figures,
+                          machine=_machine())
+    click.echo(f"rimr reproduce: wrote {report}")
