@@ -17,6 +17,16 @@ def _dbm(power_w: float) -> float:
     return 10.0 * math.log10(power_w * 1e3)
 
 
+def _refine(values: np.ndarray, i: int, axis: np.ndarray) -> float:
+    """Axis value at the sub-bin peak near index i (parabola through the log magnitudes)."""
+    if 0 < i < len(values) - 1 and values[i - 1] > 0 and values[i + 1] > 0 and values[i] > 0:
+        a, b, c = np.log(values[i - 1:i + 2].astype(np.float64))
+        den = a - 2 * b + c
+        if den < 0:
+            return float(np.interp(i + 0.5 * (a - c) / den, np.arange(len(axis)), axis))
+    return float(axis[i])
+
+
 def simulate_targets(targets, rig, *, seed: int, noise: bool, adc: bool) -> np.ndarray:
     """IF samples complex64 [A, N] of point targets through the receiver model."""
     from rimr.simulator.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
@@ -93,7 +103,10 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
         k = int(np.clip(np.round(t.range_m / r_axis[1]), 1, len(r_axis) - 2))
         near = cube[..., max(k - 2, 0):k + 3]  # the strongest cell within 2 range bins of the target
         ia, ie, ir = np.unravel_index(int(np.argmax(near)), near.shape)
+        ir += max(k - 2, 0)
+        r_pk = _refine(cube[ia, ie, :], ir, r_axis)
+        u_pk, v_pk = _refine(cube[:, ie, ir], ia, u), _refine(cube[ia, :, ir], ie, v)
         click.echo(f"target {i}: {t.range_m:.3f} m, az {t.azimuth_deg:+.1f} deg, el {t.elevation_deg:+.1f} deg, "
                    f"RCS {t.rcs_m2:g} m^2: P_r {_dbm(pr):.1f} dBm (SNR {_dbm(pr) - noise_dbm:.1f} dB per "
-                   f"sample); cube peak at {r_axis[max(k - 2, 0) + ir]:.3f} m, u {u[ia]:+.3f}, v {v[ie]:+.3f} "
+                   f"sample); cube peak at {r_pk:.3f} m, u {u_pk:+.3f}, v {v_pk:+.3f} "
                    f"(expected u {p[0] / t.range_m:+.3f}, v {-p[1] / t.range_m:+.3f})")

@@ -1,5 +1,6 @@
 """`rimr-sim targets` end to end: a radar-only dataset any outside tool can process from the shard alone."""
 import json
+import re
 
 import h5py
 import numpy as np
@@ -30,6 +31,10 @@ def test_targets_writes_a_shard_an_outside_tool_can_process(tmp_path, capsys):
     text = _ok(["targets", "--target", "5.0,10,0", "--target", "3.2,-20,5,0.5", "--rig", "iwr6843isk",
                 "--out", str(out), "--dca1000", "--seed", "3"], capsys)
     assert "target 1: 5.000 m" in text and "capture.bin" in text
+    peaks_m = [float(v) for v in re.findall(r"cube peak at ([0-9.]+) m", text)]
+    assert len(peaks_m) == 2 and abs(peaks_m[0] - 5.0) < 0.01 and abs(peaks_m[1] - 3.2) < 0.01
+    p_r = float(re.search(r"target 1: .*P_r (-?[0-9.]+) dBm", text).group(1))
+    assert p_r == -81.4  # 10 log10(P_t G^2 lambda^2 sigma / ((4 pi)^3 R^4)) + 30, with the pattern at 10 deg
     manifest = read_manifest(out)
     assert manifest["num_samples"] == 1
     shard = out / manifest["shards"][0]["file"]
