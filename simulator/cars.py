@@ -164,18 +164,36 @@ def _check_type(car_type: str) -> TypeRanges:
     return CAR_TYPES[car_type]
 
 
+def _roof_length_m(s: CarSpec) -> float:
+    """Flat roof left between the windscreen top and the rear window top."""
+    crown = s.roof_crown_m
+    d_roof_f = s.hood_length_m + (s.height_m * (1 - s.belt_front_frac) - crown) / np.tan(np.radians(s.windscreen_deg))
+    d_roof_r = (s.length_m - s.deck_length_m
+                - (s.height_m * (1 - s.deck_frac) - crown) / np.tan(np.radians(s.backlight_deg)))
+    return float(d_roof_r - d_roof_f)
+
+
+#: the least roof between the windscreen and the rear window [m]
+MIN_ROOF_M = 0.45
+
+
 def sample_spec(car_type: str, rng: np.random.Generator, *, mirrors: bool = True) -> CarSpec:
-    """Draw one car of `car_type` from its ranges (uniform, in the field order of `TypeRanges`)."""
+    """Draw one car of `car_type` from its ranges (uniform, in the field order of `TypeRanges`),
+    drawing again where hood, windscreen, rear window and deck leave less than `MIN_ROOF_M` of roof."""
     ranges = _check_type(car_type)
-    values = {}
-    for f in fields(TypeRanges):
-        r = getattr(ranges, f.name)
-        if isinstance(r, tuple):
-            values[f.name] = round(float(rng.uniform(*r)), 4)
-    values["roof_crown_m"] = round(float(rng.uniform(0.03, 0.05)), 4)
-    values["wheel_inset_m"] = round(float(rng.uniform(0.01, 0.03)), 4)
-    paint = _PAINT[int(rng.integers(len(_PAINT)))]
-    return CarSpec(car_type, **values, paint=paint, mirrors=mirrors)
+    for _ in range(100):
+        values = {}
+        for f in fields(TypeRanges):
+            r = getattr(ranges, f.name)
+            if isinstance(r, tuple):
+                values[f.name] = round(float(rng.uniform(*r)), 4)
+        values["roof_crown_m"] = round(float(rng.uniform(0.03, 0.05)), 4)
+        values["wheel_inset_m"] = round(float(rng.uniform(0.01, 0.03)), 4)
+        paint = _PAINT[int(rng.integers(len(_PAINT)))]
+        spec = CarSpec(car_type, **values, paint=paint, mirrors=mirrors)
+        if _roof_length_m(spec) >= MIN_ROOF_M:
+            return spec
+    raise RimrError(f"{car_type}: no draw in 100 left a roof of {MIN_ROOF_M} m; check CAR_TYPES")
 
 
 # -- longitudinal profiles ---------------------------------------------------------------------
@@ -204,8 +222,8 @@ class _Profiles:
         self.d_roof_f = self.d_cowl + (H - belt_c - crown) / np.tan(np.radians(s.windscreen_deg))
         self.d_deck = L - s.deck_length_m
         self.d_roof_r = self.d_deck - (H - crown - deck_h) / np.tan(np.radians(s.backlight_deg))
-        if self.d_roof_r - self.d_roof_f < 0.4:
-            raise RimrError(f"{s.car_type}: roof shorter than 0.4 m ({self.d_roof_r - self.d_roof_f:.2f}); "
+        if self.d_roof_r - self.d_roof_f < 0.3:
+            raise RimrError(f"{s.car_type}: roof shorter than 0.3 m ({self.d_roof_r - self.d_roof_f:.2f}); "
                             "hood, windscreen and deck do not fit the length")
         nose = min(0.15, 0.12 * self.d_cowl)
         self.top = PchipInterpolator(
@@ -279,6 +297,8 @@ class _Profiles:
         ctrl = np.array([(0.0, z_b), (w_in, z_b), (w_in + 0.02, z_low), (w - tuck, z_low), (w, z_mid),
                          (w - 0.01, z_belt)] + top)
         radii = np.array([0.0, 0.01, 0.01, 0.06, 0.15, 0.06] + top_r + [0.0])
+        for _ in range(2):  # the fillet cuts the widest corner: push it out until the body is w wide
+            ctrl[4, 0] += w - _fillet(ctrl, radii)[:, 0].max()
         return ctrl, radii
 
 
@@ -302,10 +322,13 @@ def _glass(p: _Profiles, ds: np.ndarray, kind: str, n_u: int) -> np.ndarray:
         i5 = np.searchsorted(half[:, 1], ctrl[4, 1])  # from the widest point upward
         part = half[i5:]
         z_belt, z_edge = ctrl[5, 1], ctrl[6, 1]
-        if kind == "side":
-            zz = part[:, 1]
-            mono = np.maximum.accumulate(zz)
-            yz = resample_between(part, mono, z_belt + 0.05, z_edge - 0.035, n_u)
+        if kind == "side":  # on the straight side piece, clear of the sill and roof-edge fillets
+            seg5, seg6 = np.linalg.norm(ctrl[6] - ctrl[5]), np.linalg.norm(ctrl[7] - ctrl[6])
+            r5 = min(radii[5], 0.45 * seg5, 0.45 * np.linalg.norm(ctrl[5] - ctrl[4]))
+            r6 = min(radii[6], 0.45 * seg5, 0.45 * seg6)
+            dz = (z_edge - z_belt) / seg5
+            z0, z1 = max(z_belt + 0.05, z_belt + r5 * dz + 0.005), min(z_edge - 0.035, z_edge - r6 * dz - 0.01)
+            yz = resample_between(part, np.maximum.accumulate(part[:, 1]), z0, z1, n_u)
             rows.append(np.column_stack([np.full(n_u, p.L / 2 - d), yz]))
         else:
             y_max = ctrl[6, 0] - 0.08  # A/C pillars
@@ -365,17 +388,22 @@ def _glass_spans(p: _Profiles) -> dict[str, list[tuple[float, float]]]:
         side = [(d_a, mid - 0.05), (mid + 0.05, d_c)]
     else:
         side = [(d_a, d_c)]
+
     def at_height(d0: float, d1: float, z: float) -> float:  # the roof line is monotone in between
         dd = np.linspace(d0, d1, 400)
         zz = p.top(dd)
         return float(np.interp(z, zz, dd) if zz[-1] > zz[0] else np.interp(z, zz[::-1], dd[::-1]))
 
+    def tall(d0: float, d1: float) -> np.ndarray:  # where the glass rises 6 cm clear of the sill crease
+        dd = np.linspace(d0, d1, 400)
+        return dd[np.array([np.subtract(*p.edge_at(x)[::-1]) for x in dd]) > 0.06]
+
     s = p.s
     z_hi = s.height_m - s.roof_crown_m - 0.05
-    front = (at_height(p.d_cowl, p.d_roof_f, s.belt_front_frac * s.height_m + 0.07),
-             at_height(p.d_cowl, p.d_roof_f, z_hi))
+    front = (max(at_height(p.d_cowl, p.d_roof_f, s.belt_front_frac * s.height_m + 0.07),
+                 tall(p.d_cowl, p.d_roof_f)[0]), at_height(p.d_cowl, p.d_roof_f, z_hi))
     rear = (at_height(p.d_roof_r, p.d_deck, z_hi),
-            at_height(p.d_roof_r, p.d_deck, s.deck_frac * s.height_m + 0.05))
+            min(at_height(p.d_roof_r, p.d_deck, s.deck_frac * s.height_m + 0.05), tall(p.d_roof_r, p.d_deck)[-1]))
     spans = {"glass_front": [front], "glass_side_l": side, "glass_rear": [rear]}
     return {k: [(round(float(a), 6), round(float(b), 6)) for a, b in v] for k, v in spans.items()}
 
@@ -400,6 +428,16 @@ def _visual(mesh: trimesh.Trimesh, name: str, rgba) -> trimesh.Trimesh:
     return mesh
 
 
+def _spaced(d: np.ndarray, min_gap_m: float) -> np.ndarray:
+    """Stations d [N] thinned to at least `min_gap_m` apart, both ends kept (glass normals come from
+    neighbouring rows; rows a millimetre apart, as at the arch edges, would fold the sheet)."""
+    keep = [d[0]]
+    for x in d[1:-1]:
+        if x - keep[-1] >= min_gap_m and d[-1] - x >= min_gap_m:
+            keep.append(x)
+    return np.array(keep + [d[-1]])
+
+
 def build_car(spec: CarSpec) -> trimesh.Scene:
     """The car described by `spec` as a scene of named parts (car frame, see the module docstring)."""
     p = _Profiles(spec)
@@ -414,7 +452,7 @@ def build_car(spec: CarSpec) -> trimesh.Scene:
     # glass rows on body stations: the sheet follows the faceted body, not just the smooth profile
     for name, sp in spans.items():
         kind, n_u, out = ("side", 4, np.array([0.0, 1.0, 0.0])) if "side" in name else ("top", 6, np.zeros(3))
-        rows = [d[(d >= a) & (d <= b)] for a, b in sp]
+        rows = [_spaced(d[(d >= a) & (d <= b)], 0.02) for a, b in sp]
         sheets = [sheet(_glass(p, r, kind, n_u), GLASS_OFFSET_M, out) for r in rows]
         parts[name] = _visual(trimesh.util.concatenate(sheets), "glass", glass_rgba)
     left = parts["glass_side_l"]
