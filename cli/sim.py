@@ -40,6 +40,10 @@ from .sim_generate import COMMANDS as _generate_commands  # noqa: E402
 for _command in _generate_commands:
     cli.add_command(_command)
 
+from .sim_assets import assets as assets_group  # noqa: E402
+
+cli.add_command(assets_group)
+
 
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr-sim", argv)
