@@ -520,7 +520,7 @@ def _read_toml(text: str, source: str) -> dict:
 
 def _resolve(name_or_path: str | Path, seen: tuple[str, ...] = ()) -> tuple[dict, str]:
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
+    if path.suffix == ".toml" or path.is_file():
         if not path.is_file():
             raise RigError(f"{path}: rig file not found")
         source = str(path)

@@ -113,7 +113,7 @@ def get_scenario(name: str) -> ScenarioConfig:
 def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = None) -> ScenarioConfig:
     """A preset by name or a TOML file (optionally `base = "<preset>"`), then `overrides`."""
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
+    if path.suffix == ".toml" or path.is_file():
         if not path.is_file():
             raise RimrError(f"{path}: scenario file not found")
         try:
