@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import dataclass, replace
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
@@ -216,9 +217,14 @@ class _Context:
     antenna: object
 
 
-@lru_cache(maxsize=1)
-def _pool(threads: int) -> ThreadPoolExecutor:
+@lru_cache(maxsize=4)
+def _pool_for(threads: int, pid: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(threads, thread_name_prefix="rimr-trace")
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    # keyed by process id: a pool inherited through fork() has no threads in the child
+    return _pool_for(threads, os.getpid())
 
 
 def _trace_block(ctx: _Context, dirs_s: np.ndarray, omega: np.ndarray, weight: np.ndarray,

@@ -98,3 +98,30 @@ def test_tracer_gives_the_same_paths_with_both_backends():
     assert abs(len(pa) - len(pb)) <= 0.002 * len(pa)
     pow_a, pow_b = (np.abs(p.amplitude) ** 2 for p in (pa, pb))
     assert abs(pow_a.sum() / pow_b.sum() - 1) < 0.01
+
+
+def test_tracer_works_in_a_forked_child_after_the_parent_traced():
+    import multiprocessing as mp
+    from rimr.simulator.geometry import look_at
+    from rimr.simulator.rig import load_rig
+    from rimr.simulator.tracer import TraceSettings, trace_paths
+    scene = _scene()
+    rig = load_rig("iwr6843isk")
+    pose = look_at([5.0, 0.0, 1.25], [0, 0, 1.25])
+    settings = TraceSettings(angular_step_deg=0.4, max_bounces=2)
+    caster = get_backend("embree").build(scene)
+    parent = len(trace_paths(scene, rig, pose, settings, backend=caster))  # pools now exist here
+    _FORKED.update(scene=scene, caster=caster, rig=rig, pose=pose, settings=settings)
+    ctx = mp.get_context("fork")  # the child inherits the caster (not picklable) with the memory
+    with ctx.Pool(1) as pool:
+        child = pool.apply_async(_count_paths).get(timeout=60)
+    assert child == parent
+
+
+_FORKED: dict = {}
+
+
+def _count_paths():
+    from rimr.simulator.tracer import trace_paths
+    f = _FORKED
+    return len(trace_paths(f["scene"], f["rig"], f["pose"], f["settings"], backend=f["caster"]))

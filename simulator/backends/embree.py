@@ -55,7 +55,8 @@ class EmbreeCaster:
         self._scene = rtcore_scene.EmbreeScene()
         # unshared vertices: [T, 3, 3] keeps primID == soup row, seams and duplicates as they are
         self._mesh = mesh_construction.TriangleMesh(self._scene, np.ascontiguousarray(tri, np.float32))
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._pool = None
+        self._pool_pid = None
 
     def _run(self, origins, directions, tmax, query: str):
         o = np.ascontiguousarray(origins, np.float32)
@@ -71,8 +72,10 @@ class EmbreeCaster:
             def call(a, b):
                 return self._scene.run(o[a:b], d[a:b], dists=far[a:b])
         chunks = min(self.threads, max(1, n // MIN_RAYS_PER_THREAD))
-        if chunks <= 1 or self._pool is None:
+        if chunks <= 1:
             return [call(0, n)]
+        if self._pool_pid != os.getpid():  # first use, or a caster inherited through fork()
+            self._pool, self._pool_pid = ThreadPoolExecutor(self.threads), os.getpid()
         edges = np.linspace(0, n, chunks + 1).astype(int)
         return list(self._pool.map(call, edges[:-1], edges[1:]))
 
