@@ -97,6 +97,9 @@ class Stage1Config:
 
 register_task_config("stage1", Stage1Config)
 
+#: initial bias of G's last layer: sigmoid(-4) = 0.018, below any foreground depth / max_depth_m
+OUTPUT_BIAS_INIT = -4.0
+
 
 # ------------------------------------------------------------------------------------------ networks
 def orient_cube(cube: torch.Tensor, pool: tuple[int, int, int] = (1, 1, 1)) -> torch.Tensor:
@@ -249,6 +252,9 @@ class Stage1Task:
         D = DiscriminatorR2I(self.cfg, self.net_cube, self.out_size)
         init_weights(G)
         init_weights(D)
+        # Most pixels are background (depth 0): start the output near 0 instead of sigmoid(0) = 0.5,
+        # i.e. half the maximum depth everywhere, which the first hundreds of steps would spend undoing.
+        nn.init.constant_(G.last.bias, OUTPUT_BIAS_INIT)
         return {"G": G, "D": D}
 
     def prepare_cube(self, cube: torch.Tensor) -> torch.Tensor:
