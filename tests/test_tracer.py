@@ -238,3 +238,19 @@ def test_lbox_lab_has_walls_floor_and_a_flag_robot_that_moves():
     seen = [np.any(trace_paths(scene, RIG, pose, TraceSettings(angular_step_deg=0.5, max_bounces=1)).object_id
                    == CLUTTER_ID0) for pose in rig.views.poses()]
     assert any(seen)
+
+
+def test_large_metal_plate_returns_like_its_image_source():
+    """A mirror much larger than the lobe footprint sends back what a radar at the mirror image
+    (distance 2d) would receive: Friis, Pt Gt Gr lambda^2 R / ((4 pi)^2 (2d)^2)."""
+    d = 3.0
+    settings = TraceSettings(angular_step_deg=0.2, az_fov_deg=(-30, 30), el_fov_deg=(-30, 30),
+                             power_floor_db=None, diffuse_fraction=0.0)
+    paths = trace_paths(Scene((plate(0, d, 4.0),)), RIG, POSE, settings)
+    a = RIG.antenna
+    g = 10 ** ((a.tx_gain_dbi + a.rx_gain_dbi) / 10)
+    from rimr.simulator.materials import get_material
+    refl = float(get_material("metal").reflectance(np.array(1.0), RIG.chirp.start_freq_hz))
+    expected = RIG.receiver.tx_power_w * g * RIG.chirp.wavelength_m ** 2 * refl / ((4 * math.pi) ** 2 * (2 * d) ** 2)
+    # the returns come from within a few lobe widths of boresight, where the pattern is within 1 %
+    assert abs(10 * math.log10(total_power(paths) / expected)) < 0.1
