@@ -57,6 +57,8 @@ def test_backend_registry():
     with pytest.raises(KeyError, match="embree"):
         get_backend("optix")
     assert get_backend("embree").name == "embree"
+    from rimr.simulator.backends.mitsuba import gpu_available
+    assert get_backend("auto").name == ("mitsuba" if gpu_available() else "embree")
     scene = _scene()
     caster = get_backend("embree").build(scene)
     assert resolve_caster(scene, caster) is caster
