@@ -48,7 +48,8 @@ class _Progress:
 @click.option("--scenario", default="cars", show_default=True, help="Scenario preset or TOML file.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
-@click.option("--shard-size", type=int, default=32, show_default=True, help="Samples per shard.")
+@click.option("--shard-size", type=int, default=16, show_default=True,
+              help="Samples per shard (the unit of resume).")
 @click.option("--quality", type=click.Choice(["draft", "default", "high"]), default="default",
               show_default=True, help="Ray density and bounces.")
 @click.option("--num-shards", type=int, default=1, show_default=True,

@@ -211,7 +211,8 @@ def preview(root: str | Path, index: int, out: str | Path) -> Path:
             centre_w = np.asarray(d["object/box"][:3], np.float64) if "object/box" in d else \
                 np.array([*rig.views.center_m, 0.0])
             dist = float(np.linalg.norm(poses[v][:3, 3] - centre_w))
-            ax.set_ylim(max(0.0, dist - rig.views.scene_radius_m), min(float(rng_m[-1]), dist + rig.views.scene_radius_m))
+            half_m = rig.views.scene_radius_m
+            ax.set_ylim(max(0.0, dist - half_m), min(float(rng_m[-1]), dist + half_m))
             ax.set_xlabel("azimuth [deg]")
             ax.set_ylabel("range [m]")
             ax.set_title(f"view {v}: radar cube, top (max over elevation)")

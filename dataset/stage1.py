@@ -89,7 +89,8 @@ class Stage1Dataset(Dataset):
                "box": torch.from_numpy(np.asarray(d["object/box"], np.float32)),
                "index": i, "view": view}
         if self.return_if:
-            out["if"] = torch.from_numpy(np.ascontiguousarray(self.data.read(i, ["radar/if"], view=view)["radar/if"]))
+            sig = self.data.read(i, ["radar/if"], view=view)["radar/if"]
+            out["if"] = torch.from_numpy(np.ascontiguousarray(sig))
         else:
             cube = self.cube_of(i, view)
             out["cube"] = torch.from_numpy(np.ascontiguousarray(normalize_cube(cube) if self.normalize else cube,

@@ -28,8 +28,9 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from .errors import RimrError
-from .generate_config import (DEFAULT_ORIENTATIONS, QUALITIES, SPLIT_PRESETS, GenerateConfig, MeshEntry,  # noqa: F401
-                              build_config, resolve_meshes, sample_seed, split_orientations)
+from .generate_config import (  # noqa: F401 - re-exported: the generation API in one place
+    DEFAULT_ORIENTATIONS, QUALITIES, SPLIT_PRESETS, GenerateConfig, MeshEntry, build_config, resolve_meshes,
+    sample_seed, split_orientations)
 
 log = logging.getLogger(__name__)
 

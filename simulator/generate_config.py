@@ -227,7 +227,7 @@ def sar_reference_rig(rig):
 
 def build_config(meshes: Sequence[str | Path], *, orientations: int | None = None, views: int | None = None,
                  rig: str | Path = "3drimr-2snap", scenario: str | Path = "cars", seed: int = 0,
-                 quality: str = "default", shard_size: int = 32, split: str | None = None,
+                 quality: str = "default", shard_size: int = 16, split: str | None = None,
                  test_fraction: float | None = 0.2, cache_cubes: bool = False, sar_reference: bool = False,
                  gt_points: int = 4096, mesh_overrides: dict[str, Any] | None = None,
                  check_meshes: bool = True) -> GenerateConfig:
@@ -245,8 +245,9 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
     the_rig = _views_override(load_rig(rig), views)
     scen = load_scenario(scenario)
     trace = dataclasses.asdict(trace_settings(quality))
-    n_orient, test = split_orientations(DEFAULT_ORIENTATIONS if orientations is None and split is None else orientations,
-                                       split=split, test_fraction=test_fraction, seed=seed)
+    if orientations is None and split is None:
+        orientations = DEFAULT_ORIENTATIONS
+    n_orient, test = split_orientations(orientations, split=split, test_fraction=test_fraction, seed=seed)
     entries = resolve_meshes(meshes, mesh_overrides, check=check_meshes)
     return GenerateConfig(
         meshes=entries, orientations=n_orient, rig_json=the_rig.to_json(), scenario=scen.to_dict(),

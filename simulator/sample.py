@@ -90,7 +90,8 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
         view_seeds = [_seed_int(s) for s in s_trace.spawn(len(poses))]
         sig, depth, cubes, sig_sar = [], [], [], []
         for v, pose in enumerate(poses):
-            paths = trace_paths(scene, rig, pose, dataclasses.replace(settings, seed=view_seeds[v]), backend=caster)
+            view_settings = dataclasses.replace(settings, seed=view_seeds[v])
+            paths = trace_paths(scene, rig, pose, view_settings, backend=caster)
             x = add_thermal_noise(synthesize_if(paths, rig), rig, noise_rng)  # A N complex64
             sig.append(x)
             if config.cache_cubes:
