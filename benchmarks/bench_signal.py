@@ -92,12 +92,14 @@ def bench_cube() -> None:
 def bench_big() -> None:
     rig = load_rig("3drimr-sar")
     paths = random_paths(1_000_000, seed=1)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    before = resource.getrusage(resource.RUSAGE_SELF)
     out, t = _timed(lambda: synthesize_if(paths, rig, nthreads=1))
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"\n1e6 paths x {rig.num_antennas} antennas (3drimr-sar), fast, 1 thread: {t:.1f} s, output "
-          f"{out.shape} {out.dtype}; peak RSS {peak:.0f} MiB (before the call {before:.0f} MiB, "
-          f"incl. the path set and this benchmark's earlier steps)")
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    print(f"\n1e6 paths x {rig.num_antennas} antennas (3drimr-sar), fast, 1 thread: {t:.1f} s wall, "
+          f"{cpu:.1f} s CPU, output {out.shape} {out.dtype}; peak RSS {after.ru_maxrss / 1024:.0f} MiB "
+          f"(before the call {before.ru_maxrss / 1024:.0f} MiB: interpreter, libraries, the path set and "
+          "any earlier steps of this run)")
 
 
 def main() -> None:
