@@ -68,8 +68,11 @@ def _median_time(fn, repeats: int) -> float:
     return _best_times([fn], repeats)[0]
 
 
-def raw_embree(scene, batches, threads: int):
-    """A callable replaying the batches through embreex directly (arrays converted beforehand)."""
+def raw_embree(scene, batches, threads: int, full_output: bool = False):
+    """A callable replaying the batches through embreex directly (arrays converted beforehand).
+
+    full_output: closest-hit queries return embreex's distances, normals and ids (output=1) instead
+    of the primID alone (what the tracer's backend asks for, computing the distance itself)."""
     from embreex import mesh_construction, rtcore_scene
     es = rtcore_scene.EmbreeScene()
     mesh = mesh_construction.TriangleMesh(es, np.ascontiguousarray(scene.soup.triangles, np.float32))
@@ -81,6 +84,8 @@ def raw_embree(scene, batches, threads: int):
     def one(kind, o, d, t, a, b):
         # the cheapest closest-hit query embreex has (primID only), as the tracer's backend uses
         if kind == "hit":
+            if full_output:
+                return es.run(o[a:b], d[a:b], dists=t[a:b].copy(), output=1)
             return es.run(o[a:b], d[a:b], dists=t[a:b].copy())
         return es.run(o[a:b], d[a:b], dists=t[a:b].copy(), query="OCCLUDED")
 
@@ -118,10 +123,12 @@ def bench_mesh(path: Path, rig, settings: TraceSettings, repeats: int, with_mits
     rec = Recorder(caster)
     trace_paths(scene, rig, pose, settings, backend=rec)
     rays = rec.rays
-    t_trace, t_raw = _best_times([lambda: trace_paths(scene, rig, pose, settings, backend=caster),
-                                  raw_embree(scene, rec.batches, caster.threads)], repeats)
+    t_trace, t_raw, t_full = _best_times([lambda: trace_paths(scene, rig, pose, settings, backend=caster),
+                                          raw_embree(scene, rec.batches, caster.threads),
+                                          raw_embree(scene, rec.batches, caster.threads, True)], repeats)
     row = {"mesh": path.name, "triangles": len(scene.soup.triangles), "rays": rays, "paths": None,
-           "trace_s": t_trace, "raw_embree_s": t_raw, "ratio_embree": t_raw / t_trace}
+           "trace_s": t_trace, "raw_embree_s": t_raw, "ratio_embree": t_raw / t_trace,
+           "raw_full_s": t_full, "ratio_full": t_full / t_trace}
     row["paths"] = len(trace_paths(scene, rig, pose, settings, backend=caster))
     if with_mitsuba:
         mcaster = get_backend("mitsuba").build(scene)
@@ -150,9 +157,9 @@ def main(argv=None) -> int:
     print(f"# default settings: step {settings.step_deg} deg, FOV az {settings.az_fov_deg} el "
           f"{settings.el_fov_deg}, max_bounces {settings.max_bounces}; embree threads "
           f"{get_backend('embree').build(_tiny_scene()).threads}")
-    print("| mesh | triangles | rays cast | paths | tracer s | raw embree s | raw/tracer | "
-          "tracer (mitsuba) s | raw mitsuba s | raw/tracer |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| mesh | triangles | rays cast | paths | tracer s | raw embree s (primID) | raw/tracer | "
+          "raw embree s (output=1) | raw/tracer | tracer (mitsuba) s | raw mitsuba s | raw/tracer |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     first_scene_path = None
     for folder in folders:
         if not folder.is_dir():
@@ -165,7 +172,8 @@ def main(argv=None) -> int:
             m = (f"{r['mitsuba_trace_s']:.3f} | {r['raw_mitsuba_s']:.3f} | {r['ratio_mitsuba']:.2f}"
                  if "ratio_mitsuba" in r else "- | - | -")
             print(f"| {r['mesh']} | {r['triangles']} | {r['rays']} | {r['paths']} | {r['trace_s']:.3f} | "
-                  f"{r['raw_embree_s']:.3f} | {r['ratio_embree']:.2f} | {m} |", flush=True)
+                  f"{r['raw_embree_s']:.3f} | {r['ratio_embree']:.2f} | {r['raw_full_s']:.3f} | "
+                  f"{r['ratio_full']:.2f} | {m} |", flush=True)
     if first_scene_path is None:
         return 1
     asset = load_mesh(first_scene_path)
