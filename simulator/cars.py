@@ -203,6 +203,16 @@ def _round_end(e: np.ndarray, radius: float) -> np.ndarray:
     return np.sqrt(1.0 - (1.0 - u) ** 2)
 
 
+def _corner_max_y(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, r: float) -> float:
+    """Largest y of the 3-point fillet samples (tangent points and Bezier midpoint) at corner p1, as
+    `fillet_polyline` places them."""
+    la, lb = float(np.hypot(*(p1 - p0))), float(np.hypot(*(p2 - p1)))
+    r = min(r, 0.45 * la, 0.45 * lb)
+    y1 = p1[0] - r * (p1[0] - p0[0]) / la
+    y2 = p1[0] + r * (p2[0] - p1[0]) / lb
+    return max(y1, y2, 0.25 * y1 + 0.5 * p1[0] + 0.25 * y2)
+
+
 class _Profiles:
     """Heights and widths along the car as functions of d, the distance behind the front bumper."""
 
@@ -297,8 +307,8 @@ class _Profiles:
         ctrl = np.array([(0.0, z_b), (w_in, z_b), (w_in + 0.02, z_low), (w - tuck, z_low), (w, z_mid),
                          (w - 0.01, z_belt)] + top)
         radii = np.array([0.0, 0.01, 0.01, 0.06, 0.15, 0.06] + top_r + [0.0])
-        for _ in range(2):  # the fillet cuts the widest corner: push it out until the body is w wide
-            ctrl[4, 0] += w - _fillet(ctrl, radii)[:, 0].max()
+        for _ in range(4):  # the fillet cuts the widest corner: push it out until the body is w wide
+            ctrl[4, 0] += w - _corner_max_y(ctrl[3], ctrl[4], ctrl[5], radii[4])
         return ctrl, radii
 
 
@@ -341,7 +351,7 @@ def _glass(p: _Profiles, ds: np.ndarray, kind: str, n_u: int) -> np.ndarray:
 
 def _side_window_range(p: _Profiles) -> tuple[float, float]:
     """d interval where the greenhouse is tall enough for a side window (pillars left over)."""
-    d = np.linspace(p.d_cowl, p.d_deck, 200)
+    d = np.linspace(p.d_cowl, p.d_deck, 120)
     g = np.array([p.edge_at(x)[1] - p.edge_at(x)[0] for x in d])
     tall = d[g > 0.5 * g.max()]
     d_a = tall[0] + 0.06
@@ -395,7 +405,7 @@ def _glass_spans(p: _Profiles) -> dict[str, list[tuple[float, float]]]:
         return float(np.interp(z, zz, dd) if zz[-1] > zz[0] else np.interp(z, zz[::-1], dd[::-1]))
 
     def tall(d0: float, d1: float) -> np.ndarray:  # where the glass rises 6 cm clear of the sill crease
-        dd = np.linspace(d0, d1, 400)
+        dd = np.linspace(d0, d1, 120)
         return dd[np.array([np.subtract(*p.edge_at(x)[::-1]) for x in dd]) > 0.06]
 
     s = p.s

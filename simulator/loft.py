@@ -5,8 +5,18 @@ says so, with a vertex order fixed by the inputs (so the same inputs give the sa
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import trimesh
+
+
+@lru_cache(maxsize=64)
+def _unit_steps(n: int, ends: bool) -> np.ndarray:
+    """[n, 1] evenly spaced parameters in [0, 1] (with or without the end points), read-only."""
+    t = np.linspace(0, 1, n)[:, None] if ends else np.linspace(0, 1, n + 2)[1:-1, None]
+    t.flags.writeable = False
+    return t
 
 
 def fillet_polyline(ctrl: np.ndarray, radii: np.ndarray, corner_pts: np.ndarray, line_pts: np.ndarray,
@@ -32,10 +42,9 @@ def fillet_polyline(ctrl: np.ndarray, radii: np.ndarray, corner_pts: np.ndarray,
             t1 = t2 = ctrl[i]
         n_line = line_pts[i - 1] * scale + (scale - 1)
         if n_line:
-            u = np.linspace(0, 1, n_line + 2)[1:-1, None]
-            out.append(prev + u * (t1 - prev))
+            out.append(prev + _unit_steps(n_line, False) * (t1 - prev))
         if i < k - 1:
-            t = np.linspace(0, 1, (corner_pts[i] - 1) * scale + 1)[:, None]
+            t = _unit_steps((corner_pts[i] - 1) * scale + 1, True)
             out.append((1 - t) ** 2 * t1 + 2 * t * (1 - t) * ctrl[i] + t ** 2 * t2)
         else:
             out.append(ctrl[-1:])

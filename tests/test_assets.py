@@ -146,12 +146,11 @@ def test_glass_lies_just_proud_of_the_body(cars):
 
 def test_deterministic_and_seed_dependent():
     for t in ("sedan", "pickup"):
-        a, b, c = glb_bytes(make_car(t, 7)), glb_bytes(make_car(t, 7)), glb_bytes(make_car(t, 8))
+        sa, sc = make_car(t, 7), make_car(t, 8)
+        a, b, c = glb_bytes(sa), glb_bytes(make_car(t, 7)), glb_bytes(sc)
         assert a == b
         assert a != c
-        ea = make_car(t, 7).geometry["body"].extents
-        ec = make_car(t, 8).geometry["body"].extents
-        assert np.abs(ea - ec).max() > 1e-3
+        assert np.abs(sa.geometry["body"].extents - sc.geometry["body"].extents).max() > 1e-3
 
 
 def test_glb_round_trip_keeps_names_and_sizes():
