@@ -254,3 +254,17 @@ def test_large_metal_plate_returns_like_its_image_source():
     expected = RIG.receiver.tx_power_w * g * RIG.chirp.wavelength_m ** 2 * refl / ((4 * math.pi) ** 2 * (2 * d) ** 2)
     # the returns come from within a few lobe widths of boresight, where the pattern is within 1 %
     assert abs(10 * math.log10(total_power(paths) / expected)) < 0.1
+
+
+def test_scenario_from_a_toml_file(tmp_path):
+    from rimr.simulator.scenarios import load_scenario
+    path = tmp_path / "wet-road.toml"
+    path.write_text('base = "cars"\nground_material = "concrete"\nyaw_step_deg = 10.0\n')
+    cfg = load_scenario(path)
+    assert (cfg.name, cfg.ground_material, cfg.yaw_step_deg, cfg.ground) == ("wet-road", "concrete", 10.0, True)
+    path.write_text('base = "cars"\nground_material = "lava"\n')
+    with pytest.raises(RimrError, match="lava"):
+        load_scenario(path)
+    path.write_text("base = \n")
+    with pytest.raises(RimrError, match="not valid TOML"):
+        load_scenario(path)
