@@ -198,3 +198,30 @@ def test_presets_overrides_and_errors(tmp_path):
     f.write_text('stage = "stage1"\n[task]\nencoder_channels = [1, 2]\n')
     with pytest.raises(ConfigError, match="6 layers"):
         load_config(f)
+
+
+def _ddp_worker(rank, world, port, folder, results):
+    import os
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
+                      LOCAL_RANK=str(rank))
+    import torch.distributed as dist
+    tr = Trainer(toy_config(), ToyData(16), folder, ToyTask)
+    tr.fit(max_steps=2)  # one epoch: 16 items, 2 ranks, batches of 4
+    results[rank] = ([p.detach().clone() for p in tr.bare["G"].parameters()],
+                     [p.detach().clone() for p in tr.bare["D"].parameters()], sorted(tr.task.seen))
+    dist.destroy_process_group()
+
+
+def test_two_process_ddp_keeps_ranks_in_sync(tmp_path):
+    import socket
+    import torch.multiprocessing as mp
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    manager = mp.Manager()
+    results = manager.dict()
+    mp.spawn(_ddp_worker, args=(2, port, str(tmp_path), results), nprocs=2, join=True)
+    (g0, d0, seen0), (g1, d1, seen1) = results[0], results[1]
+    assert all(torch.allclose(a, b) for a, b in zip(g0, g1)) and all(torch.allclose(a, b) for a, b in zip(d0, d1))
+    assert sorted(seen0 + seen1) == list(range(16))  # DistributedSampler: the ranks split the epoch
+    assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "log.csv").is_file()
