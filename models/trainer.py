@@ -100,6 +100,7 @@ def choose_device(setting: str, info: DistInfo) -> torch.device:
         if not torch.cuda.is_available():
             raise RimrError("train.device = 'cuda' but no CUDA device is available")
         torch.cuda.set_device(info.local_rank)
+        torch.backends.cudnn.benchmark = True  # fixed input sizes: let cuDNN pick the fastest 3D convs
         return torch.device("cuda", info.local_rank)
     return torch.device("cpu")
 
