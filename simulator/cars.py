@@ -13,7 +13,6 @@ wheels standing on z = 0. Part names: "body", "glass_front", "glass_rear", "glas
 """
 from __future__ import annotations
 
-import io
 import logging
 from dataclasses import asdict, dataclass, fields
 
@@ -493,9 +492,19 @@ def make_car(car_type: str, seed: int | list[int] = 0, *, mirrors: bool = True) 
     return build_car(sample_spec(car_type, np.random.default_rng(seed), mirrors=mirrors))
 
 
+#: vertex grid of the exported files [m]: far above float64 noise, so libm or BLAS differences
+#: between machines cannot change a byte
+GLB_GRID_M = 1e-5
+
+
 def glb_bytes(scene: trimesh.Scene) -> bytes:
-    """The scene as a binary glTF, byte-identical for identical scenes (no normals: they are derived
-    from the faces on loading)."""
-    buf = io.BytesIO()
-    buf.write(trimesh.exchange.gltf.export_glb(scene, include_normals=False))
-    return buf.getvalue()
+    """A scene of named parts (identity transforms, as built here) as a binary glTF, byte-identical
+    for identical scenes: vertices on a `GLB_GRID_M` grid, parts in insertion order, no normals
+    (they come from the faces on loading), no timestamps."""
+    out = trimesh.Scene()
+    for name, g in scene.geometry.items():
+        v = np.round(g.vertices / GLB_GRID_M) * GLB_GRID_M
+        out.add_geometry(trimesh.Trimesh(v, g.faces, visual=g.visual, process=False), geom_name=name,
+                         node_name=name)
+    out.metadata.update(scene.metadata)
+    return trimesh.exchange.gltf.export_glb(out, include_normals=False)

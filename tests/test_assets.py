@@ -158,7 +158,7 @@ def test_glb_round_trip_keeps_names_and_sizes():
     back = trimesh.load(io.BytesIO(glb_bytes(scene)), file_type="glb", force="scene")
     assert list(back.geometry) == list(scene.geometry)
     for name, g in scene.geometry.items():
-        np.testing.assert_allclose(back.geometry[name].bounds, g.bounds, atol=1e-6)
+        np.testing.assert_allclose(back.geometry[name].bounds, g.bounds, atol=1e-5)
         assert len(back.geometry[name].faces) == len(g.faces)
     assert back.metadata["rimr_car"]["car_type"] == "wagon"
 
