@@ -1,6 +1,6 @@
 """Procedural cars with real-vehicle proportions, as named parts for ray tracing.
 
-A car is a body lofted through rounded cross-sections (one every ~10 cm along its length, closed by flat
+A car is a body lofted through rounded cross-sections (one every ~14 cm along its length, closed by flat
 end caps), four revolved wheels sitting in wheel arches, glass sheets lying 4 mm proud of the body
 (windscreen, side windows, rear window) and, optionally, two door mirrors. Every dimension is drawn
 from a per-type range taken from production cars of that class (`CAR_TYPES`), so `make_car(type, seed)`
@@ -163,13 +163,13 @@ def _check_type(car_type: str) -> TypeRanges:
     return CAR_TYPES[car_type]
 
 
-def _roof_length_m(s: CarSpec) -> float:
-    """Flat roof left between the windscreen top and the rear window top."""
-    crown = s.roof_crown_m
-    d_roof_f = s.hood_length_m + (s.height_m * (1 - s.belt_front_frac) - crown) / np.tan(np.radians(s.windscreen_deg))
-    d_roof_r = (s.length_m - s.deck_length_m
-                - (s.height_m * (1 - s.deck_frac) - crown) / np.tan(np.radians(s.backlight_deg)))
-    return float(d_roof_r - d_roof_f)
+def _roof_ends(s: CarSpec) -> tuple[float, float]:
+    """Distances behind the front bumper of the windscreen top and of the rear window top [m]."""
+    d_roof_f = s.hood_length_m + (s.height_m * (1 - s.belt_front_frac) - s.roof_crown_m) / np.tan(
+        np.radians(s.windscreen_deg))
+    d_roof_r = s.length_m - s.deck_length_m - (s.height_m * (1 - s.deck_frac) - s.roof_crown_m) / np.tan(
+        np.radians(s.backlight_deg))
+    return float(d_roof_f), float(d_roof_r)
 
 
 #: the least roof between the windscreen and the rear window [m]
@@ -190,7 +190,7 @@ def sample_spec(car_type: str, rng: np.random.Generator, *, mirrors: bool = True
         values["wheel_inset_m"] = round(float(rng.uniform(0.01, 0.03)), 4)
         paint = _PAINT[int(rng.integers(len(_PAINT)))]
         spec = CarSpec(car_type, **values, paint=paint, mirrors=mirrors)
-        if _roof_length_m(spec) >= MIN_ROOF_M:
+        if np.subtract(*_roof_ends(spec)[::-1]) >= MIN_ROOF_M:
             return spec
     raise RimrError(f"{car_type}: no draw in 100 left a roof of {MIN_ROOF_M} m; check CAR_TYPES")
 
@@ -216,21 +216,15 @@ class _Profiles:
     """Heights and widths along the car as functions of d, the distance behind the front bumper."""
 
     def __init__(self, s: CarSpec) -> None:
-        rng_ = s.ranges
         L, H = s.length_m, s.height_m
-        self.s, self.L = s, L
-        self.open_bed = rng_.open_bed
-        self.fo = s.front_overhang_m
-        self.ro = L - s.wheelbase_m - self.fo
+        self.s, self.L, self.open_bed = s, L, s.ranges.open_bed
+        self.fo, self.ro = s.front_overhang_m, L - s.wheelbase_m - s.front_overhang_m
         self.d_axles = (self.fo, self.fo + s.wheelbase_m)
         self.arch_r = s.wheel_radius_m + s.arch_gap_m
         belt_c, belt_r = s.belt_front_frac * H, s.belt_rear_frac * H
         hood_f, deck_h = s.hood_front_frac * H, s.deck_frac * H
-        crown = s.roof_crown_m
-        self.d_cowl = s.hood_length_m
-        self.d_roof_f = self.d_cowl + (H - belt_c - crown) / np.tan(np.radians(s.windscreen_deg))
-        self.d_deck = L - s.deck_length_m
-        self.d_roof_r = self.d_deck - (H - crown - deck_h) / np.tan(np.radians(s.backlight_deg))
+        self.d_cowl, self.d_deck = s.hood_length_m, L - s.deck_length_m
+        self.d_roof_f, self.d_roof_r = _roof_ends(s)
         if self.d_roof_r - self.d_roof_f < 0.3:
             raise RimrError(f"{s.car_type}: roof shorter than 0.3 m ({self.d_roof_r - self.d_roof_f:.2f}); "
                             "hood, windscreen and deck do not fit the length")
@@ -247,8 +241,7 @@ class _Profiles:
         arch_top = 2 * s.wheel_radius_m + s.arch_gap_m
         self.bed_floor = max(deck_h - 0.50, arch_top + 0.04)
         self.r_plan = (min(0.40, self.fo - self.arch_r - 0.05), min(0.30, self.ro - self.arch_r - 0.05))
-        self.half_w = s.width_m / 2
-        self.w_in = s.track_half_m - s.tyre_width_m / 2 - 0.04
+        self.half_w, self.w_in = s.width_m / 2, s.track_half_m - s.tyre_width_m / 2 - 0.04
         self.tan_tumble = np.tan(np.radians(s.tumblehome_deg))
 
     def arch(self, d: float) -> float:
@@ -348,18 +341,6 @@ def _glass(p: _Profiles, ds: np.ndarray, kind: str, n_u: int) -> np.ndarray:
     return np.stack(rows)
 
 
-def _side_window_range(p: _Profiles) -> tuple[float, float]:
-    """d interval where the greenhouse is tall enough for a side window (pillars left over)."""
-    d = np.linspace(p.d_cowl, p.d_deck, 120)
-    g = np.array([p.edge_at(x)[1] - p.edge_at(x)[0] for x in d])
-    tall = d[g > 0.5 * g.max()]
-    d_a = tall[0] + 0.06
-    d_c = tall[-1] - (0.10 if p.s.ranges.doors == 4 else 0.06)
-    if p.s.car_type in ("sedan", "coupe", "sports"):  # a C-pillar before the rear window
-        d_c = min(d_c, p.d_roof_r + 0.25 * (p.d_deck - p.d_roof_r))
-    return d_a, d_c
-
-
 def _wheel(radius: float, width: float) -> trimesh.Trimesh:
     """Tyre with rounded shoulders and a recessed rim, axis y, outer face at +y, centred at 0."""
     w, sh, rim = width / 2, 0.035, radius - 0.11
@@ -390,8 +371,13 @@ def _stations(p: _Profiles, extra: list[float]) -> np.ndarray:
 
 
 def _glass_spans(p: _Profiles) -> dict[str, list[tuple[float, float]]]:
-    """d intervals of the windows: windscreen, left side window(s), rear window."""
-    d_a, d_c = _side_window_range(p)
+    """d intervals of the windows: windscreen, left side window(s) where the greenhouse is tall
+    (a B-pillar on four doors, a C-pillar on sedans), rear window."""
+    d = np.linspace(p.d_cowl, p.d_deck, 120)
+    g = np.array([np.subtract(*p.edge_at(x)[::-1]) for x in d])
+    d_a, d_c = d[g > 0.5 * g.max()][[0, -1]] + [0.06, -0.10 if p.s.ranges.doors == 4 else -0.06]
+    if p.s.car_type in ("sedan", "coupe", "sports"):
+        d_c = min(d_c, p.d_roof_r + 0.25 * (p.d_deck - p.d_roof_r))
     if p.s.ranges.doors == 4:
         mid = d_a + 0.48 * (d_c - d_a)
         side = [(d_a, mid - 0.05), (mid + 0.05, d_c)]
