@@ -44,6 +44,9 @@ class Stage1Config:
     disc_channels: tuple[int, ...] = (16, 32, 64, 128, 256, 512, 512, 512, 512)  #: the 9 2D-conv layers
     disc_head_channels: int = 256  #: between D's two final convolutions
     skip_values: int = 8  #: largest values along range that form the skip map
+    #: also pass the range positions of those values (our option, off in the paper preset: the paper
+    #: says the skip passes range information on, but lists only the values)
+    skip_ranges: bool = False
     output_size: tuple[int, int] = (0, 0)  #: (H, W) of the predicted depth; (0, 0) = the data's camera
     max_depth_m: float = 10.0  #: depth normalisation: d / max_depth_m in [0, 1]
     foreground_min_m: float = 1.0  #: predicted depth below this is "no surface" (prediction, metrics)
@@ -110,9 +113,14 @@ def orient_cube(cube: torch.Tensor, pool: tuple[int, int, int] = (1, 1, 1)) -> t
     return x
 
 
-def skip_map(x: torch.Tensor, k: int) -> torch.Tensor:
-    """[B, 1, El, Az, R] -> [B, k, El, Az]: the k largest values along range, largest first."""
-    return torch.topk(x[:, 0], k, dim=-1).values.permute(0, 3, 1, 2)
+def skip_map(x: torch.Tensor, k: int, ranges: bool = False) -> torch.Tensor:
+    """[B, 1, El, Az, R] -> [B, k, El, Az]: the k largest values along range, largest first; with
+    `ranges`, [B, 2k, El, Az]: then also where they are (range index / R, in [0, 1))."""
+    top = torch.topk(x[:, 0], k, dim=-1)
+    if not ranges:
+        return top.values.permute(0, 3, 1, 2)
+    where = top.indices.to(x.dtype) / x.shape[-1]
+    return torch.cat([top.values, where], -1).permute(0, 3, 1, 2)
 
 
 class CubeEncoder(nn.Module):
@@ -139,7 +147,7 @@ class GeneratorR2I(nn.Module):
     def __init__(self, cfg: Stage1Config, cube_shape: tuple[int, int, int], out_size: tuple[int, int]) -> None:
         super().__init__()
         el, az, _ = cube_shape
-        self.k, self.out_size = cfg.skip_values, tuple(out_size)
+        self.k, self.ranges, self.out_size = cfg.skip_values, cfg.skip_ranges, tuple(out_size)
         self.encoder = CubeEncoder(cube_shape, cfg.encoder_channels, cfg.leaky_slope)
         ch = cfg.decoder_channels
         h0, w0 = el // 32, az // 32
@@ -154,7 +162,7 @@ class GeneratorR2I(nn.Module):
         for i in range(1, 6):  # layers 2-6: double to the cube's angular size
             head += up(ch[i - 1], ch[i], (2, 2))
         self.head = nn.Sequential(*head)
-        tail, size, c_in = [], [el, az], ch[5] + self.k
+        tail, size, c_in = [], [el, az], ch[5] + self.k * (2 if self.ranges else 1)
         for i in (6, 7):  # layers 7-8: double while below the output size
             stride = tuple(2 if 2 * s <= o else 1 for s, o in zip(size, out_size))
             tail += up(c_in, ch[i], stride)
@@ -166,7 +174,7 @@ class GeneratorR2I(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         code = self.encoder(x)[:, :, None, None]  # B C6 1 1
         y = self.head(code)  # B ch5 El Az
-        y = self.tail(torch.cat([y, skip_map(x, self.k).to(y.dtype)], 1))  # B ch7 h w
+        y = self.tail(torch.cat([y, skip_map(x, self.k, self.ranges).to(y.dtype)], 1))  # B ch7 h w
         if self.tail_size != self.out_size:
             y = F.interpolate(y, size=self.out_size, mode="bilinear", align_corners=False)
         return torch.sigmoid(self.last(y))  # B 1 H W

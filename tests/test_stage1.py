@@ -89,6 +89,8 @@ def test_orientation_and_skip_map():
     s = skip_map(x, 8)
     assert s.shape == (1, 8, 64, 64)
     assert s[0, :3, 13, 10].tolist() == [1.0, 0.5, 0.0] and s[0, 0].sum() == 1.0
+    with_ranges = skip_map(x, 2, ranges=True)
+    assert with_ranges.shape == (1, 4, 64, 64) and with_ranges[0, 2:, 13, 10].tolist() == [100 / 256, 30 / 256]
     pooled = orient_cube(cube, (2, 2, 2))
     assert pooled.shape == (1, 1, 32, 32, 128) and pooled[0, 0, 6, 5, 50] == 1.0
 
