@@ -44,6 +44,10 @@ from .reproduce import reproduce_command  # noqa: E402
 
 cli.add_command(reproduce_command)
 
+from .reconstruct import reconstruct_command  # noqa: E402
+
+cli.add_command(reconstruct_command)
+
 
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr", argv)

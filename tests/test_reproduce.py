@@ -3,20 +3,30 @@ and figures, and a rerun skips every finished step."""
 import json
 import re
 
+import numpy as np
 import pytest
 
 from rimr.cli.main import cli
 from rimr.cli.reproduce import load_plan
+from rimr.simulator.errors import RimrError
 
 
-def test_reproduce_smoke_end_to_end(tmp_path):
-    out = tmp_path / "smoke"
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "smoke"
     cli.main(args=["reproduce", "cars", "--scale", "smoke", "--out", str(out), "--workers", "1"],
              prog_name="rimr", standalone_mode=False)
+    return out
+
+
+def test_reproduce_smoke_end_to_end(smoke_run):
+    out = smoke_run
     report = (out / "report.md").read_text()
     assert "## Table I" in report and "## Table II" in report
     # our rows and the paper's rows are in both tables
-    assert re.search(r"\| rimr 3DRIMR-Cars \| [\d.]+ cm", report)
+    # (4 training steps: the model's values may be n/a when it predicts no surface yet)
+    row = re.search(r"^\| rimr 3DRIMR-Cars \|(.*)\|$", report, re.M)
+    assert row and len(row.group(1).split("|")) == 7
     assert "| classical (cfar) |" in report and "| 3DRIMR-Cars (paper) | 16 cm" in report
     for label in ("| 3DRIMR |", "| DPN |", "| CLN |", "| rimr-fold (ours) |", "| coarse input"):
         assert label in report
@@ -42,3 +52,59 @@ def test_reproduce_smoke_end_to_end(tmp_path):
 def test_unknown_plan_lists_what_exists():
     with pytest.raises(KeyError, match="cars/smoke"):
         load_plan("cars", "huge")
+
+
+def _constant_depth_stage1(src, dst, depth_m):
+    """A Stage-1 checkpoint whose generator predicts `depth_m` at every pixel: a model with a known answer."""
+    import torch
+
+    from rimr.models.trainer import load_checkpoint
+
+    ckpt = load_checkpoint(src)
+    g = ckpt["models"]["G"]
+    max_depth = ckpt["config"]["task"]["max_depth_m"]
+    g["last.weight"].zero_()
+    g["last.bias"].fill_(float(np.log(depth_m / max_depth / (1 - depth_m / max_depth))))  # sigmoid^-1
+    torch.save(ckpt, dst)
+    return dst
+
+
+def test_reconstruct_from_captures_and_dataset(tmp_path, smoke_run):
+    from rimr.cli.reconstruct import reconstruct_sample
+    from rimr.cli.sim import cli as sim_cli
+    from rimr.dataset.shards import open_dataset
+    from rimr.models.pointcloud_io import read_ply
+    from rimr.simulator.geometry import invert_pose, transform_points
+
+    out = smoke_run
+    stage1 = _constant_depth_stage1(out / "stage1" / "checkpoint.pt", tmp_path / "stage1-5m.pt", 5.0)
+    stage2 = out / "stage2-3drimr" / "checkpoint.pt"
+    # the coarse cloud is the union of the four 5 m planes, back-projected with the sample's poses
+    result = reconstruct_sample(stage1, stage2, out / "data", 3)
+    poses = open_dataset(out / "data").read(3, ["pose/sensor_to_world"])["pose/sensor_to_world"]
+    z = np.stack([transform_points(invert_pose(p), result["coarse"])[:, 2] for p in poses])  # V n
+    assert np.all(np.min(np.abs(z - 5.0), axis=0) < 1e-3)
+    assert result["points"].shape == (256, 3) and np.all(np.isfinite(result["points"]))
+
+    caps = tmp_path / "caps"
+    sim_cli.main(args=["export-captures", str(out / "data"), "--sample", "3", "--out", str(caps)],
+                 prog_name="rimr-sim", standalone_mode=False)
+    args = ["reconstruct", "--stage1", str(stage1), "--stage2", str(stage2)]
+    cli.main(args=args + ["--input", str(caps), "--out", str(tmp_path / "a.ply"), "--preview", str(tmp_path / "a.png")],
+             prog_name="rimr", standalone_mode=False)
+    pts, _ = read_ply(tmp_path / "a.ply")
+    assert pts.shape == (256, 3) and np.all(np.isfinite(pts))
+    assert (tmp_path / "a.png").stat().st_size > 10_000
+    for name in ("b.ply", "c.ply"):  # same input twice: same bytes
+        cli.main(args=args + ["--input", str(out / "data"), "--sample", "3", "--out", str(tmp_path / name)],
+                 prog_name="rimr", standalone_mode=False)
+    assert (tmp_path / "b.ply").read_bytes() == (tmp_path / "c.ply").read_bytes()
+    # the untrained smoke model predicts no surface: said in one line, no file written
+    with pytest.raises(RimrError, match="Stage 1 found no surface"):
+        cli.main(args=["reconstruct", "--stage1", str(out / "stage1" / "checkpoint.pt"), "--stage2", str(stage2),
+                       "--input", str(caps), "--out", str(tmp_path / "e.ply")], prog_name="rimr", standalone_mode=False)
+    assert not (tmp_path / "e.ply").exists()
+    # checkpoints swapped: a one-line error naming the file
+    with pytest.raises(RimrError, match="stage2-3drimr/checkpoint.pt: is a 'stage2' checkpoint"):
+        cli.main(args=["reconstruct", "--stage1", str(stage2), "--stage2", str(stage2), "--input", str(caps),
+                       "--out", str(tmp_path / "d.ply")], prog_name="rimr", standalone_mode=False)

@@ -1,0 +1,126 @@
+"""rimr reconstruct: four radar captures -> Stage 1 depth views -> Stage 2 dense point cloud (PLY).
+
+The inference path of a user with a real IWR6843ISK: INPUT is a capture folder (`captures.toml` with
+four DCA1000 `.bin` + sidecar files and the sensor poses, see `rimr-sim import-captures`) or a dataset
+folder with `--sample I`. No ground truth is used: the cloud is centred on the mean of the coarse
+(back-projected) points, not on the object box.
+"""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import click
+import numpy as np
+
+from rimr.simulator.errors import RimrError
+
+
+def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample: int, device: str = "auto",
+                       seed: int = 0) -> dict[str, np.ndarray]:
+    """{"points" [m, 3], "coarse" [n, 3], "depth" [V, H, W]} in the world frame (metres) for one sample."""
+    import torch
+
+    from rimr.dataset.processing import radar_cube
+    from rimr.dataset.shards import open_dataset
+    from rimr.dataset.stage1 import normalize_cube
+    from rimr.dataset.stage2 import coarse_points, item_rng, resample
+    from rimr.models.stage1 import load_generator, resize_depth
+    from rimr.models.stage2_task import generator_from_checkpoint, predict_clouds
+    from rimr.models.trainer import load_checkpoint
+
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
+                       ("cpu" if device == "auto" else device))
+    ds = open_dataset(data)
+    if not 0 <= sample < len(ds):
+        raise RimrError(f"{data}: sample {sample} out of range (0..{len(ds) - 1})")
+    rig = ds.rig
+    ck1 = load_checkpoint(stage1_ckpt)
+    if ck1.get("stage") != "stage1":
+        raise RimrError(f"{stage1_ckpt}: is a {ck1.get('stage')!r} checkpoint, not stage1")
+    trained_shape = ck1.get("data_info", {}).get("cube_shape")
+    here = [rig.cube.azimuth_bins, rig.cube.elevation_bins, rig.cube.range_bins]
+    if trained_shape is not None and list(trained_shape) != here:
+        raise RimrError(f"{data}: cubes are {here}, {stage1_ckpt} was trained on {trained_shape}")
+    task, G1 = load_generator(ck1)
+    G1 = G1.to(dev).eval()
+    ck2 = load_checkpoint(stage2_ckpt)
+    try:
+        G2, cfg2 = generator_from_checkpoint(ck2, dev)
+    except RimrError as exc:
+        raise RimrError(f"{stage2_ckpt}: {exc}") from None
+
+    rec = ds.read(sample, ["radar/if", "pose/sensor_to_world"])
+    cubes = np.stack([normalize_cube(np.asarray(radar_cube(x, rig), np.float32)) for x in rec["radar/if"]])
+    with torch.no_grad():
+        depth = task.predict(G1, torch.from_numpy(cubes).to(dev))
+        depth = resize_depth(depth, (rig.camera.height, rig.camera.width)).cpu().numpy()  # V H W
+    union = coarse_points(depth, rig.camera.intrinsics, np.asarray(rec["pose/sensor_to_world"], float))
+    if len(union) == 0:
+        raise RimrError(f"{data}: sample {sample}: Stage 1 found no surface in any view")
+    center = union.mean(axis=0)
+    coarse = resample(union - center, cfg2.task.n_points, "fps", item_rng(seed, sample))
+    points = predict_clouds(G2, torch.from_numpy(coarse)[None].to(dev))[0].cpu().numpy()
+    return {"points": points + center, "coarse": coarse + center, "depth": depth, "center": center}
+
+
+@click.command("reconstruct")
+@click.option("--stage1", "stage1_ckpt", required=True, type=click.Path(path_type=Path), help="Stage-1 checkpoint.pt.")
+@click.option("--stage2", "stage2_ckpt", required=True, type=click.Path(path_type=Path), help="Stage-2 checkpoint.pt.")
+@click.option("--input", "input_path", required=True, type=click.Path(path_type=Path),
+              help="A capture folder (captures.toml) or a dataset folder.")
+@click.option("--sample", type=int, default=0, show_default=True, help="Sample index in the input.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="PLY file to write.")
+@click.option("--preview", type=click.Path(path_type=Path), default=None, help="PNG of depth views and clouds.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, preview, device) -> None:
+    """Reconstruct a dense point cloud from four radar captures with trained Stage-1 and Stage-2 models."""
+    from rimr.dataset.captures import CAPTURES_FILE, import_captures
+    from rimr.models.pointcloud_io import write_ply
+
+    for p in (stage1_ckpt, stage2_ckpt):
+        if not p.is_file():
+            raise RimrError(f"{p}: checkpoint not found")
+    with tempfile.TemporaryDirectory(prefix="rimr-reconstruct-") as tmp:
+        data = input_path
+        if (input_path / CAPTURES_FILE).is_file():
+            data = import_captures(input_path, Path(tmp) / "captures")
+        elif not (input_path / "manifest.json").is_file():
+            raise RimrError(f"{input_path}: neither a capture folder ({CAPTURES_FILE}) nor a dataset (manifest.json)")
+        result = reconstruct_sample(stage1_ckpt, stage2_ckpt, data, sample, device)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_ply(out, result["points"].astype(np.float32),
+              comment=f"rimr reconstruct, world frame, metres, from {input_path} sample {sample}")
+    click.echo(f"rimr: wrote {out} ({len(result['points'])} points)")
+    if preview is not None:
+        _preview(result, preview)
+        click.echo(f"rimr: wrote {preview}")
+
+
+def _preview(result: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    depth = result["depth"]
+    views = len(depth)
+    fig = plt.figure(figsize=(3.0 * max(views, 2), 6.4))
+    for v in range(views):
+        ax = fig.add_subplot(2, max(views, 2), v + 1)
+        ax.imshow(np.where(depth[v] > 0, depth[v], np.nan), cmap="viridis_r")
+        ax.set_title(f"Stage-1 depth, view {v}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for k, (key, title) in enumerate((("coarse", "coarse input (4 views)"), ("points", "Stage-2 output"))):
+        ax = fig.add_subplot(2, 2, 3 + k, projection="3d")
+        p = result[key]
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=1, c=p[:, 2], cmap="viridis")
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_zlabel("z [m]")
+        ax.set_box_aspect(np.maximum(np.ptp(p, axis=0), 1e-3))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
