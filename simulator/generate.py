@@ -15,12 +15,16 @@ refused.
 
 import contextlib
 import fcntl
+import itertools
 import json
 import logging
 import multiprocessing as mp
 import os
 import shutil
 import subprocess
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -172,19 +176,38 @@ def _worker_run(g: int) -> tuple[int, dict]:
 
 def _results(config: GenerateConfig, samples: list[int], workers: int,
              factory: Callable[[GenerateConfig], SampleFn]) -> Iterator[tuple[int, dict]]:
-    """(g, arrays) for every sample, in order; with workers > 1 from a spawn pool."""
+    """(g, arrays) for every sample, in order; with workers > 1 from a process pool.
+
+    At most 2 x workers samples are in flight, so finished results never pile up. A worker that dies
+    (killed, out of memory) stops the run with a RimrError instead of hanging it; finished shards stay.
+    """
     if workers <= 1:
         fn = factory(config)
         for g in samples:
             yield g, fn(g)
         return
     # spawn, not fork: the ray-tracing libraries keep thread pools that do not survive a fork
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(config, factory)) as pool:
-        try:
-            yield from pool.imap(_worker_run, samples, chunksize=1)
-        finally:
-            pool.terminate()
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                               initargs=(config, factory))
+    window: deque = deque()
+    todo = iter(samples)
+    try:
+        for g in itertools.islice(todo, 2 * workers):
+            window.append(pool.submit(_worker_run, g))
+        while window:
+            try:
+                result = window.popleft().result()
+            except BrokenProcessPool:
+                raise RimrError("generate: a worker process died (killed or out of memory?); finished "
+                                "shards are kept, rerun the same command to resume") from None
+            nxt = next(todo, None)
+            if nxt is not None:
+                window.append(pool.submit(_worker_run, nxt))
+            yield result
+    finally:
+        for fut in window:
+            fut.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def shard_attrs(config: GenerateConfig, scene: dict) -> dict[str, Any]:

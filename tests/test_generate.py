@@ -255,3 +255,27 @@ def test_a_second_run_on_the_same_part_is_refused(assets, reference):
         fcntl.flock(held, fcntl.LOCK_EX)
         with pytest.raises(RimrError, match="another generate run is writing"):
             run_plan(plan)
+
+
+def test_a_dead_worker_stops_the_run_with_an_error(assets, tmp_path):
+    import multiprocessing as mp
+
+    from rimr.simulator.errors import RimrError
+    from rimr.simulator.generate import build_config, plan_run, run_plan
+
+    config = build_config([assets], orientations=6, rig=assets / "rig.toml", scenario="free-space",
+                          quality="draft", shard_size=2, test_fraction=0.5)
+    plan = plan_run(config, tmp_path / "dead")
+    killed = []
+
+    def progress(n):  # after the first finished sample, kill -9 one worker
+        if not killed:
+            victim = mp.active_children()[0]
+            os.kill(victim.pid, signal.SIGKILL)
+            killed.append(victim.pid)
+
+    t0 = time.monotonic()
+    with pytest.raises(RimrError, match="a worker process died"):
+        run_plan(plan, workers=2, progress=progress)
+    assert killed and time.monotonic() - t0 < 60
+    assert not list((tmp_path / "dead").glob("*.tmp"))
