@@ -1,6 +1,7 @@
 """rimr-sim generate / merge / inspect / preview: make, join, check and look at datasets."""
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -47,7 +48,8 @@ class _Progress:
 @click.option("--rig", default="3drimr-2snap", show_default=True, help="Rig preset or TOML file.")
 @click.option("--scenario", default="cars", show_default=True, help="Scenario preset or TOML file.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes.")
+@click.option("--workers", type=int, default=None,
+              help="Worker processes [default: the usable CPUs, at most 8].")
 @click.option("--shard-size", type=int, default=16, show_default=True,
               help="Samples per shard (the unit of resume).")
 @click.option("--quality", type=click.Choice(["draft", "default", "high"]), default="default",
@@ -76,6 +78,9 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
     """
     from rimr.simulator.generate import build_config, plan_run, run_plan
 
+    if workers is None:
+        workers = max(1, min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                             else os.cpu_count() or 1))
     paths = list(meshes) + list(more_meshes)
     if not paths:
         raise click.UsageError("give at least one mesh file or folder with --meshes")
@@ -90,6 +95,7 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
     click.echo(f"rimr-sim: {len(config.meshes)} meshes x {config.orientations} orientations x {n_views} views "
                f"= {config.num_samples} samples in {config.num_shards} shards (config {config.config_hash[:12]})",
                err=True)
+    click.echo(f"rimr-sim: {workers} worker process{'es' if workers > 1 else ''}", err=True)
     if plan.done:
         click.echo(f"rimr-sim: resuming, {len(plan.done)} of {len(plan.shards)} shards already done", err=True)
     bar = _Progress(plan.samples_todo, "generate")

@@ -46,7 +46,7 @@ def assets(tmp_path_factory):
 def gen_args(assets, out, *extra, orientations=6, scenario="free-space"):
     return ["generate", "--meshes", assets, "--out", out, "--orientations", orientations, "--quality", "draft",
             "--shard-size", 2, "--rig", assets / "rig.toml", "--scenario", scenario, "--test-fraction", 0.5,
-            *extra]
+            "--workers", 1, *extra]
 
 
 def shard_bytes(folder):
