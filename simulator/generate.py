@@ -166,7 +166,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(config: GenerateConfig, factory: Callable[[GenerateConfig], SampleFn]) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     _WORKER["fn"] = factory(config)
 
 
@@ -186,7 +185,11 @@ def _results(config: GenerateConfig, samples: list[int], workers: int,
         for g in samples:
             yield g, fn(g)
         return
-    # spawn, not fork: the ray-tracing libraries keep thread pools that do not survive a fork
+    # spawn, not fork: the ray-tracing libraries keep thread pools that do not survive a fork. The
+    # workers share the cores, so each runs OpenMP / BLAS on one thread (spawned children inherit
+    # the environment, which is restored when the pool is done).
+    saved = os.environ.get("OMP_NUM_THREADS")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
                                initargs=(config, factory))
     window: deque = deque()
@@ -208,6 +211,8 @@ def _results(config: GenerateConfig, samples: list[int], workers: int,
         for fut in window:
             fut.cancel()
         pool.shutdown(wait=True, cancel_futures=True)
+        if saved is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
 
 
 def shard_attrs(config: GenerateConfig, scene: dict) -> dict[str, Any]:
