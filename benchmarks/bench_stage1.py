@@ -66,12 +66,14 @@ def bare_step_seconds(trainer, batch, steps: int) -> float:
         t0 = time.perf_counter()
         fake = G(cube)
         optD.zero_grad(set_to_none=True)
-        pr, pf = D(cube, real), D(cube, fake.detach())
+        n = real.shape[0]
+        p = D(cube, torch.cat([real, fake.detach()]))
+        pr, pf = p[:n], p[n:]
         (0.5 * (F.mse_loss(pr, torch.ones_like(pr)) + F.mse_loss(pf, torch.zeros_like(pf)))).backward()
         optD.step()
         D.requires_grad_(False)
         optG.zero_grad(set_to_none=True)
-        p = D(cube, fake)
+        p = D(cube, torch.cat([real, fake]))[n:]
         loss = cfg.gan_weight * F.mse_loss(p, torch.ones_like(p)) + cfg.l1_weight * F.l1_loss(fake, real)
         if task.perceptual.net is not None:
             loss = loss + cfg.perceptual_weight * task.perceptual(fake, real)

@@ -211,7 +211,11 @@ class DiscriminatorR2I(nn.Module):
                                   nn.BatchNorm2d(cfg.disc_head_channels), nn.Conv2d(cfg.disc_head_channels, 1, 1))
 
     def forward(self, cube: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-        code = torch.cat([self.cube(cube), self.depth(depth)], 1)[:, :, None, None]  # B C 1 1
+        """cube [B, ...], depth [kB, ...]: k depth images per cube (k = 2: real and fake), cube coded once."""
+        c = self.cube(cube)  # B C6
+        if depth.shape[0] != c.shape[0]:
+            c = c.repeat(depth.shape[0] // c.shape[0], 1)  # kB C6, cube-major blocks
+        code = torch.cat([c, self.depth(depth)], 1)[:, :, None, None]  # kB C 1 1
         return torch.sigmoid(self.head(code)).flatten()  # B
 
 
@@ -277,9 +281,15 @@ class Stage1Task:
     def forward(self, G: nn.Module) -> None:
         self.fake = G(self.cube)  # B 1 H W
 
+    def _judge(self, D: nn.Module, fake: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # Real and fake go through D as one batch: D's last layers work on 1 x 1 maps, where BatchNorm
+        # over an all-real or all-fake batch would remove exactly the batch-level difference D must see.
+        n = self.real.shape[0]
+        p = D(self.cube, torch.cat([self.real, fake.to(self.real.dtype)], 0)).float()  # 2B
+        return p[:n], p[n:]
+
     def d_losses(self, D: nn.Module) -> dict[str, torch.Tensor]:
-        p_real = D(self.cube, self.real).float()
-        p_fake = D(self.cube, self.fake.detach()).float()
+        p_real, p_fake = self._judge(D, self.fake.detach())
         loss = 0.5 * (F.mse_loss(p_real, torch.ones_like(p_real)) + F.mse_loss(p_fake, torch.zeros_like(p_fake)))
         return {"D_lsgan": loss}
 
@@ -287,7 +297,7 @@ class Stage1Task:
         c, fake, real = self.cfg, self.fake.float(), self.real
         out = {"G_l1": c.l1_weight * F.l1_loss(fake, real)}
         if D is not None and c.gan_weight > 0:
-            p = D(self.cube, self.fake).float()
+            _, p = self._judge(D, self.fake)
             out["G_gan"] = c.gan_weight * F.mse_loss(p, torch.ones_like(p))
         if c.perceptual_weight > 0 and self.perceptual.net is not None:
             out["G_perceptual"] = c.perceptual_weight * self.perceptual(fake, real)
