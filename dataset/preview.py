@@ -34,8 +34,9 @@ def describe(root: str | Path, verify: str = "checksum") -> str:
     n_bytes = sum(p.stat().st_size for p in ds.shard_files)
     with h5py.File(ds.shard_files[0], "r") as f:
         keys: list[tuple[str, str, tuple]] = []
-        f.visititems(lambda name, obj: keys.append((name, str(obj.dtype), obj.shape))
-                     if isinstance(obj, h5py.Dataset) else None)
+        f.visititems(lambda name, obj: keys.append(
+            (name, "utf-8 str" if h5py.check_string_dtype(obj.dtype) else str(obj.dtype), obj.shape))
+            if isinstance(obj, h5py.Dataset) else None)
         n_views = f["pose/sensor_to_world"].shape[1] if "pose/sensor_to_world" in f else \
             f["radar/if"].shape[1] if "radar/if" in f else 1
     split_text = ", ".join(f"{k} {v}" for k, v in sorted(split.items()))
