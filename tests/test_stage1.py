@@ -222,3 +222,24 @@ def test_cli_refuses_bad_input(tmp_path):
         _cli(["train", "stage1", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--config", "cpu"])
     with pytest.raises(RimrError, match="checkpoint not found"):
         _cli(["evaluate", "stage1", "--checkpoint", str(tmp_path / "x.pt"), "--data", str(tmp_path)])
+
+
+def test_discriminator_learns_to_tell_real_from_fake():
+    # Regression: with BatchNorm on D's 1x1 head, separate all-real / all-fake batches left D at 0.25.
+    _, task, nets = task_for("cpu", {"cube_shape": [64, 64, 256], "image_size": [32, 32]},
+                             ["task.perceptual_weight=0", "task.output_size=[32, 32]"])
+    D = nets["D"]
+    opt = torch.optim.Adam(D.parameters(), 2e-4, betas=(0.5, 0.999))
+    batch = TinyStage1(4, (32, 32))
+    items = [batch[i] for i in range(4)]
+    task.set_input({k: torch.stack([it[k] for it in items]) for k in ("cube", "depth")}, torch.device("cpu"))
+    with torch.no_grad():
+        task.forward(nets["G"])
+    losses = []
+    for _ in range(20):
+        opt.zero_grad()
+        loss = task.d_losses(D)["D_lsgan"]
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[0] > 0.2 and losses[-1] < 0.15, losses
