@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from rimr.simulator.backends import get_backend
-from rimr.simulator.backends.embree import MIN_RAYS_PER_THREAD
 from rimr.simulator.backends.mitsuba import mitsuba_unavailable_reason
 from rimr.simulator.meshio import list_meshes, load_mesh
 from rimr.simulator.rig import load_rig
@@ -47,6 +46,16 @@ class Recorder:
         self.batches.append(("occ", o, d, np.broadcast_to(tmax, (len(o),))))
         return self.caster.occluded(o, d, tmax)
 
+    # the Embree backend's float32 entry points, which the tracer's workers call (Embree writes
+    # the hit distances into tmax, so keep a copy); recorded from several threads: list.append is atomic
+    def intersect_prim(self, o, d, tmax):
+        self.batches.append(("hit", o, d, tmax.copy()))
+        return self.caster.intersect_prim(o, d, tmax)
+
+    def occluded_prim(self, o, d, tmax):
+        self.batches.append(("occ", o, d, tmax.copy()))
+        return self.caster.occluded_prim(o, d, tmax)
+
     @property
     def rays(self) -> int:
         return sum(len(b[1]) for b in self.batches)
@@ -69,32 +78,41 @@ def _median_time(fn, repeats: int) -> float:
 
 
 def raw_embree(scene, batches, threads: int, full_output: bool = False):
-    """A callable replaying the batches through embreex directly (arrays converted beforehand).
+    """A callable casting the recorded rays through embreex directly, as fast as it goes: all
+    closest-hit rays in one float32 array, all shadow rays in another (converted beforehand), each
+    cut into equal pieces run by `threads` threads, so little per-call overhead or imbalance counts.
 
     full_output: closest-hit queries return embreex's distances, normals and ids (output=1) instead
     of the primID alone (what the tracer's backend asks for, computing the distance itself)."""
     from embreex import mesh_construction, rtcore_scene
     es = rtcore_scene.EmbreeScene()
     mesh = mesh_construction.TriangleMesh(es, np.ascontiguousarray(scene.soup.triangles, np.float32))
-    prepared = [(kind, np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
-                 np.ascontiguousarray(np.full(len(o), 1e30) if t is None else t, np.float32))
-                for kind, o, d, t in batches]
+    prepared = []
+    for kind in ("hit", "occ"):
+        sel = [b for b in batches if b[0] == kind and len(b[1])]
+        if not sel:
+            continue
+        o = np.ascontiguousarray(np.concatenate([b[1] for b in sel]), np.float32)
+        d = np.ascontiguousarray(np.concatenate([b[2] for b in sel]), np.float32)
+        t = np.ascontiguousarray(np.concatenate([np.full(len(b[1]), 1e30) if b[3] is None else b[3] for b in sel]),
+                                 np.float32)
+        # many equal pieces on a pool: one piece per thread would be unbalanced (sky rays are cheap)
+        edges = np.linspace(0, len(o), max(1, min(16 * threads, len(o) // 2048)) + 1).astype(int)
+        prepared += [(kind, o[a:b], d[a:b], t[a:b]) for a, b in zip(edges[:-1], edges[1:])]
     pool = ThreadPoolExecutor(threads)
 
-    def one(kind, o, d, t, a, b):
+    def one(job):
+        kind, o, d, t = job
         # the cheapest closest-hit query embreex has (primID only), as the tracer's backend uses
         if kind == "hit":
             if full_output:
-                return es.run(o[a:b], d[a:b], dists=t[a:b].copy(), output=1)
-            return es.run(o[a:b], d[a:b], dists=t[a:b].copy())
-        return es.run(o[a:b], d[a:b], dists=t[a:b].copy(), query="OCCLUDED")
+                return es.run(o, d, dists=t.copy(), output=1)
+            return es.run(o, d, dists=t.copy())
+        return es.run(o, d, dists=t.copy(), query="OCCLUDED")
 
     def run():
-        for kind, o, d, t in prepared:
-            n = len(o)
-            chunks = min(threads, max(1, n // MIN_RAYS_PER_THREAD))
-            edges = np.linspace(0, n, chunks + 1).astype(int)
-            list(pool.map(lambda ab: one(kind, o, d, t, *ab), zip(edges[:-1], edges[1:])))
+        for kind in ("hit", "occ"):
+            list(pool.map(one, [job for job in prepared if job[0] == kind]))
     run.keep = (es, mesh, pool)  # keep the Embree scene alive
     return run
 

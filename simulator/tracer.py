@@ -34,6 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 
 from .backends import RayCaster, resolve_caster
 from .backends.embree import default_threads
@@ -43,13 +44,26 @@ from .paths import PathSet
 from .rig import Rig
 from .materials import fresnel_reflectance
 from .scene import Scene
+from . import tracer_numpy
+from .tracer_numpy import _LUT_SIZE, SQ_DEG_SR, speckle_phase  # noqa: F401 (speckle_phase: public)
+
+try:
+    from . import shading as _shading
+except ImportError as _exc:  # numba missing: the numpy reference path (same results, ~3x slower)
+    _shading = None
+    logging.getLogger(__name__).warning("numba not importable (%s): tracer uses its numpy path", _exc)
 
 log = logging.getLogger(__name__)
 
 FOUR_PI = 4.0 * math.pi
-SQ_DEG_SR = math.radians(1.0) ** 2  #: one square degree [sr]
-#: rays per block; blocks run on threads (numpy and embreex release the GIL)
+#: rays per block of the numpy reference path; blocks run on threads (numpy and embreex release the GIL)
 RAYS_PER_BLOCK = 32768
+#: the compiled path splits the fan into about this many chunks per thread (load balance) ...
+CHUNKS_PER_THREAD = 4
+#: ... of at least this many rays (per-call overhead)
+MIN_CHUNK_RAYS = 4096
+#: True: always take the numpy reference path (tests compare the two)
+_FORCE_NUMPY = False
 
 
 @dataclass(frozen=True)
@@ -150,32 +164,6 @@ def _fan_gain(settings: TraceSettings, antenna) -> np.ndarray:
     return g
 
 
-_M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
-_PRIMES = tuple(np.uint64(v) for v in (0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9,
-                                       0x27D4EB2F165667C5, 0xFD7046C5EF9AB54B))
-
-
-def _mix(x: np.ndarray) -> np.ndarray:
-    """splitmix64 finaliser; uint64 arithmetic wraps by design."""
-    x = (x ^ (x >> np.uint64(30))) * _M1
-    x = (x ^ (x >> np.uint64(27))) * _M2
-    return x ^ (x >> np.uint64(31))
-
-
-def speckle_phase(seed: int, object_id: np.ndarray, triangle: np.ndarray, cell: np.ndarray) -> np.ndarray:
-    """Deterministic phase [rad] in [0, 2 pi) per (seed, object, triangle, integer cell [N, 3])."""
-    with np.errstate(over="ignore"):
-        key = np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ (np.asarray(object_id).astype(np.uint64) * _PRIMES[0])
-        key ^= np.asarray(triangle).astype(np.int64).astype(np.uint64) * _PRIMES[1]
-        key = _mix(key)
-        for k in range(3):
-            key ^= cell[:, k].astype(np.int64).astype(np.uint64) * _PRIMES[2 + k]
-        h = _mix(_mix(key))
-    return (h >> np.uint64(11)).astype(np.float64) * (2.0 * math.pi / 2.0 ** 53)
-
-
-#: samples of the Fresnel look-up table over cos(theta_i) in [0, 1] (interpolation error < 1e-5)
-_LUT_SIZE = 2049
 
 
 def _triangle_tables(caster, scene: Scene, settings: TraceSettings, freq_hz: float) -> dict:
@@ -195,12 +183,13 @@ def _triangle_tables(caster, scene: Scene, settings: TraceSettings, freq_hz: flo
         vmf = kappa / (2.0 * math.pi * (1.0 - np.exp(-2.0 * kappa)))
         m = soup.material_index
         cache[key] = {"lut_row": (m * _LUT_SIZE).astype(np.int64), "kd": kd[m], "kappa": kappa[m],
-                      "spec_norm": FOUR_PI * (1.0 - kd[m]) * vmf[m], "diff_norm": 4.0 * kd[m], "lut": lut}
+                      "spec_norm": FOUR_PI * (1.0 - kd[m]) * vmf[m], "diff_norm": 4.0 * kd[m], "lut": lut,
+                      # contiguous copies for the compiled kernels
+                      "v0": np.ascontiguousarray(soup.triangles[:, 0], np.float64),
+                      "normals": np.ascontiguousarray(soup.normals, np.float64),
+                      "object_id": np.ascontiguousarray(soup.object_id, np.int32),
+                      "local_triangle": np.ascontiguousarray(soup.local_triangle, np.int64)}
     return cache[key]
-
-
-def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("ij,ij->i", a, b)
 
 
 @dataclass(frozen=True)
@@ -215,6 +204,8 @@ class _Context:
     max_len: float
     floor_w: float
     antenna: object
+    eye32: np.ndarray | None = None
+    scale: float = 1.0
 
 
 @lru_cache(maxsize=4)
@@ -227,95 +218,77 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     return _pool_for(threads, os.getpid())
 
 
-def _trace_block(ctx: _Context, dirs_s: np.ndarray, omega: np.ndarray, weight: np.ndarray,
-                 gain0: np.ndarray) -> list:
-    """Trace one block of rays through all bounces; [max_bounces] PathSet or None per bounce."""
+def _trace_chunk(ctx: _Context, fan: tuple, lo: int, hi: int) -> list:
+    """Rays lo:hi of the fan through all bounces with the compiled kernels; per bounce None or
+    (number of returns, the first arguments of `shading.emit_returns`), which writes them later."""
+    dirs_s, omega, gain0, scale = fan
     caster, scene, settings, tab, eye = ctx.caster, ctx.scene, ctx.settings, ctx.tab, ctx.eye
-    world_to_sensor, max_len, floor_w = ctx.world_to_sensor, ctx.max_len, ctx.floor_w
-    soup = scene.soup
-    off = settings.offset_m
+    fast = hasattr(caster, "intersect_prim")  # Embree: float32 rays in, primID out, on this thread
     out: list = [None] * settings.max_bounces
-    # ray state, world frame: origin, direction, weight = Pt Gt Gr lambda^2 dOmega Gamma / (4 pi)^3,
-    # unfolded length so far, first scattering point and its length, the ray's solid angle
-    org = np.broadcast_to(eye, dirs_s.shape)
-    dirw = dirs_s @ ctx.rot.T
-    length = np.zeros(len(omega))
-    first = first_len = None
-    ray_omega = np.asarray(omega)
+    n = hi - lo
+    # ray state, world frame: origin, direction (float64, and the float32 copies the caster takes),
+    # tmax, unfolded length so far, weight = Pt Gt Gr lambda^2 dOmega Gamma / (4 pi)^3, and the
+    # primary ray it continues; per primary ray: solid angle, gain, first scattering point and length
+    dirw = dirs_s[lo:hi]  # sensor frame: the kernels turn the primary rays to the world themselves
+    d32, tmax = _shading.primary_rays(dirw, ctx.rot, ctx.max_len)
+    o32 = as_strided(ctx.eye32, shape=(n, 3), strides=(0, 4), writeable=True)  # read, never written
+    org, length, weight, ray = dirw, np.zeros(n), gain0[lo:hi], np.empty(0, np.int32)
+    om, g0 = omega[lo:hi], gain0[lo:hi]
+    first, first_len = np.empty((n, 3)), np.empty(n)  # filled by the first bounce
+    w2s = ctx.world_to_sensor
     for bounce in range(1, settings.max_bounces + 1):
-        if len(dirw) == 0:
+        if len(o32) == 0:
             break
-        hits = caster.intersect(org, dirw, max_len - length)
-        sel = np.nonzero(hits.hit)[0]
-        if len(sel) == 0:
-            break
-        tri = hits.triangle[sel]
-        t = hits.t[sel]
-        org, dirw, weight, length, ray_omega = org[sel], dirw[sel], weight[sel], length[sel], ray_omega[sel]
-        if bounce == 1:
-            gain0 = gain0[sel]
-        n = soup.normals[tri]
-        p = org + t[:, None] * dirw  # N 3
-        cos_i = -_rowdot(dirw, n)
-        flip = cos_i < 0  # faces are two-sided: make the normal face the incoming ray
-        n[flip] *= -1.0
-        cos_i = np.abs(cos_i)
-        length = length + t
-        if bounce == 1:
-            first, first_len = p, length
+        if fast:
+            prim, t_in = caster.intersect_prim(o32, d32, tmax), length
         else:
-            first, first_len = first[sel], first_len[sel]
-        x = np.minimum(cos_i, 1.0) * (_LUT_SIZE - 1)
-        i0 = np.minimum(x.astype(np.int64), _LUT_SIZE - 2)
-        frac = x - i0
-        lut_i = tab["lut_row"][tri] + i0
-        refl = tab["lut"][lut_i] * (1.0 - frac) + tab["lut"][lut_i + 1] * frac
-        mirror = dirw + (2.0 * cos_i)[:, None] * n
-
-        # -- return toward the receiver through a shadow ray
-        to_rx = eye - p
-        r_out = np.sqrt(_rowdot(to_rx, to_rx))
-        w = to_rx / r_out[:, None]
-        cos_s = _rowdot(w, n)
-        ti = tri
-        cos_psi = _rowdot(mirror, w)
-        base = weight * refl / r_out ** 2
-        p_spec = base * tab["spec_norm"][ti] * np.exp(tab["kappa"][ti] * (cos_psi - 1.0))
-        p_diff = base * tab["diff_norm"][ti] * np.maximum(cos_s, 0.0)
-        # the receive gain is <= 1: returns under the floor even at full gain need no shadow ray
-        cand = (cos_s > 0) & ((length + r_out) <= max_len) & ((p_spec + p_diff) * (SQ_DEG_SR / ray_omega)
-                                                               >= floor_w)
-        idx = np.nonzero(cand)[0]
-        if len(idx):
-            blocked = caster.occluded(p[idx] + off * n[idx], w[idx], r_out[idx] - 2.0 * off)
-            idx = idx[~blocked]
-        if len(idx):
-            p_sensor = transform_points(world_to_sensor, p[idx])
-            # a direct return comes back along its own ray: the receive gain is the fan's gain there
-            gain_r = gain0[idx] if bounce == 1 else ctx.antenna.relative_gain(p_sensor)
-            ps_, pd_ = p_spec[idx] * gain_r, p_diff[idx] * gain_r
-            ok = (ps_ + pd_) * (SQ_DEG_SR / ray_omega[idx]) >= floor_w
-            if not ok.all():
-                idx, ps_, pd_, p_sensor = idx[ok], ps_[ok], pd_[ok], p_sensor[ok]
-            if len(idx):
-                gtri = tri[idx]
-                obj = soup.object_id[gtri]
-                local = soup.local_triangle[gtri]
-                cell = np.floor(p[idx] * (1.0 / settings.speckle_cell_m))
-                phase = speckle_phase(scene.speckle_seed, obj, local, cell)
-                amp = np.empty(len(idx), np.complex128)
-                a_d = np.sqrt(pd_)
-                amp.real = np.sqrt(ps_) + a_d * np.cos(phase)
-                amp.imag = a_d * np.sin(phase)
-                first_s = p_sensor if bounce == 1 else transform_points(world_to_sensor, first[idx])
-                out[bounce - 1] = PathSet(first_s, p_sensor,
-                                          length[idx] - first_len[idx], amp, obj, local,
-                                          np.full(len(idx), bounce, np.int8))
-        # -- specular continuation
-        weight = weight * (1.0 - tab["kd"][tri]) * refl
-        org = p + off * n
-        dirw = mirror / np.sqrt(_rowdot(mirror, mirror))[:, None]
+            hits = caster.intersect(o32, d32, tmax)
+            prim, t_in = hits.triangle, hits.t
+        primary = bounce == 1
+        state, cand = _shading.shade_hits(
+            prim, t_in, fast, primary, bounce == settings.max_bounces, eye, org, dirw, ctx.rot, length, weight,
+            ctx.scale, ray, first, first_len, om, tab["v0"], tab["normals"], tab["lut_row"], tab["lut"], tab["kd"],
+            tab["kappa"], tab["spec_norm"], tab["diff_norm"], ctx.max_len, ctx.floor_w, settings.offset_m)
+        c_o32, c_d32, c_tmax, c_p, c_ps, c_pd, c_len, c_ray, c_tri = cand
+        if len(c_o32):
+            blocked = caster.occluded_prim(c_o32, c_d32, c_tmax) if fast else \
+                np.asarray(caster.occluded(c_o32, c_d32, c_tmax), bool)
+            if primary:  # a direct return comes back along its own ray: the fan's gain
+                gain = g0
+            else:
+                free = ~blocked
+                gain = np.ones(len(c_o32))
+                gain[free] = ctx.antenna.relative_gain(transform_points(w2s, c_p[free]))
+            count = _shading.count_returns(blocked, gain, primary, c_ps, c_pd, c_ray, om, ctx.floor_w)
+            if count:
+                out[bounce - 1] = (count, (blocked, gain, primary, c_p, c_ps, c_pd, c_len, c_ray, c_tri, first,
+                                           first_len, om))
+        org, dirw, o32, d32, tmax, length, weight, ray = state
     return out
+
+
+def _emit(ctx: _Context, pending: list, threads: int) -> PathSet:
+    """All returns, bounce-major then ray order, written by the kernels straight into the output."""
+    total = sum(p[1][0] for p in pending)
+    first, last, interior = np.empty((total, 3)), np.empty((total, 3)), np.empty(total)
+    amp, obj, local, bounces = (np.empty(total, np.complex128), np.empty(total, np.int32),
+                                np.empty(total, np.int64), np.empty(total, np.int8))
+    at = np.cumsum([0] + [p[1][0] for p in pending])
+    tab, cell_inv = ctx.tab, 1.0 / ctx.settings.speckle_cell_m
+    seed = np.uint64(ctx.scene.speckle_seed & 0xFFFFFFFFFFFFFFFF)
+
+    def job(i):
+        bounce, (count, args) = pending[i]
+        bounces[at[i]:at[i] + count] = bounce
+        done = _shading.emit_returns(*args, ctx.world_to_sensor, ctx.floor_w, cell_inv, seed, tab["object_id"],
+                                     tab["local_triangle"], first, last, interior, amp, obj, local, int(at[i]))
+        assert done == count
+    if threads > 1 and len(pending) > 1:
+        list(_pool(threads).map(job, range(len(pending))))
+    else:
+        for i in range(len(pending)):
+            job(i)
+    return PathSet(first, last, interior, amp, obj, local, bounces)
 
 
 def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: TraceSettings | None = None,
@@ -331,7 +304,7 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
     if pose.shape != (4, 4):
         raise RimrError(f"sensor_to_world must be 4x4, got {pose.shape}")
     world_to_sensor = invert_pose(pose)
-    rot, eye = pose[:3, :3], pose[:3, 3]
+    rot, eye = np.ascontiguousarray(pose[:3, :3]), np.ascontiguousarray(pose[:3, 3])
     lam = rig.chirp.wavelength_m
     max_len = 2.0 * (settings.max_range_m or rig.chirp.max_range_m)
     peak_t = 10.0 ** (rig.antenna.tx_gain_dbi / 10.0)
@@ -343,20 +316,34 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
     tab = _triangle_tables(caster, scene, settings, rig.chirp.start_freq_hz)
 
     dirs_s, omega = ray_fan(settings)  # N 3, N
-    ctx = _Context(caster, scene, settings, tab, eye, rot, world_to_sensor, max_len, floor_w, rig.antenna)
+    ctx = _Context(caster, scene, settings, tab, eye, rot, world_to_sensor, max_len, floor_w, rig.antenna,
+                   eye.astype(np.float32), scale)
     gain0 = _fan_gain(settings, rig.antenna)
-    weight0 = scale * gain0 * omega
-    # fixed blocks of rays, so the output (bounce-major, then block, then ray order) and its bytes do
-    # not depend on how many threads run them
-    block = getattr(caster, "block_rays", RAYS_PER_BLOCK)
-    jobs = [(dirs_s[i:i + block], omega[i:i + block], weight0[i:i + block], gain0[i:i + block])
-            for i in range(0, len(omega), block)]
     threads = default_threads()
-    if threads > 1 and len(jobs) > 1:
-        results = list(_pool(threads).map(lambda job: _trace_block(ctx, *job), jobs))
+    n = len(omega)
+    # every ray is traced on its own and each stage keeps ray order, so the output (bounce-major,
+    # then ray order) and its bytes do not depend on how the rays are split into chunks and threads
+    if _shading is not None and not _FORCE_NUMPY:
+        size = min(getattr(caster, "block_rays", RAYS_PER_BLOCK),
+                   max(MIN_CHUNK_RAYS, -(-n // (CHUNKS_PER_THREAD * threads))))
+        fan = (dirs_s, omega, gain0, scale)
+        edges = list(range(0, n, size)) + [n]
+        jobs = list(zip(edges[:-1], edges[1:]))
+        if threads > 1 and len(jobs) > 1:
+            results = list(_pool(threads).map(lambda ab: _trace_chunk(ctx, fan, *ab), jobs))
+        else:
+            results = [_trace_chunk(ctx, fan, *ab) for ab in jobs]
+        pending = [(b + 1, r[b]) for b in range(settings.max_bounces) for r in results if r[b] is not None]
+        paths = _emit(ctx, pending, threads)
     else:
-        results = [_trace_block(ctx, *job) for job in jobs]
-    out = [r[b] for b in range(settings.max_bounces) for r in results if r[b] is not None]
-    paths = PathSet.concat(out)
-    log.debug("traced %d rays -> %d paths", len(omega), len(paths))
+        weight0 = scale * gain0 * omega
+        block = getattr(caster, "block_rays", RAYS_PER_BLOCK)
+        jobs = [(dirs_s[i:i + block], omega[i:i + block], weight0[i:i + block], gain0[i:i + block])
+                for i in range(0, n, block)]
+        if threads > 1 and len(jobs) > 1:
+            results = list(_pool(threads).map(lambda job: tracer_numpy.trace_block(ctx, *job), jobs))
+        else:
+            results = [tracer_numpy.trace_block(ctx, *job) for job in jobs]
+        paths = PathSet.concat([r[b] for b in range(settings.max_bounces) for r in results if r[b] is not None])
+    log.debug("traced %d rays -> %d paths", n, len(paths))
     return paths

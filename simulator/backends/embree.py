@@ -79,6 +79,17 @@ class EmbreeCaster:
         edges = np.linspace(0, n, chunks + 1).astype(int)
         return list(self._pool.map(call, edges[:-1], edges[1:]))
 
+    def intersect_prim(self, origins32: np.ndarray, directions32: np.ndarray, tmax32: np.ndarray) -> np.ndarray:
+        """[N] int32 primID (-1 = miss) of rays given as C-contiguous float32 [N, 3], [N, 3], [N],
+        on the calling thread (the tracer's workers call this in parallel). Embree writes the hit
+        distances into `tmax32`. A hit is only where the ray meets the triangle's plane in float64
+        too: callers recompute the distance from the plane, as `intersect` does."""
+        return self._scene.run(origins32, directions32, dists=tmax32)
+
+    def occluded_prim(self, origins32: np.ndarray, directions32: np.ndarray, tmax32: np.ndarray) -> np.ndarray:
+        """[N] bool occlusion of float32 rays (as `intersect_prim`), on the calling thread."""
+        return self._scene.run(origins32, directions32, dists=tmax32, query="OCCLUDED") != -1
+
     def intersect(self, origins, directions, tmax=None) -> RayHits:
         prim = np.concatenate(self._run(origins, directions, tmax, "INTERSECT")).astype(np.int64)
         # the distance to the hit triangle's plane, in float64 from the scene's own vertices

@@ -1,0 +1,113 @@
+"""The tracer's compiled kernels (simulator/shading.py) against its numpy reference
+(simulator/tracer_numpy.py): same paths, same provenance, amplitudes equal to rounding."""
+import math
+
+import numpy as np
+import pytest
+
+import rimr.simulator.tracer as tracer
+from rimr.simulator.backends import get_backend
+from rimr.simulator.backends.mitsuba import mitsuba_unavailable_reason
+from rimr.simulator.geometry import look_at
+from rimr.simulator.rig import load_rig
+from rimr.simulator.scene import Scene, SceneObject, box_part, make_ground
+from rimr.simulator.tracer import TraceSettings, speckle_phase, trace_paths
+
+shading = pytest.importorskip("rimr.simulator.shading", reason="numba is not installed")
+
+RIG = load_rig("iwr6843isk")
+#: off the 5 mm speckle grid: a surface lying exactly on a cell boundary (a ground at z = 0) gets
+#: a phase that depends on the last bit of the hit point, which the two implementations round apart
+SHIFT = np.array([0.00123, -0.00234, 0.00171])
+
+
+def _scene(speckle_seed=5):
+    pose = np.eye(4)
+    pose[:3, 3] = SHIFT
+    ground = make_ground(1000, "asphalt", (24, 24))
+    ground = SceneObject(ground.object_id, ground.name, ground.parts, pose, role="ground")
+    car = SceneObject(0, "car", (box_part("body", (4.0, 1.8, 1.0), "metal", (0, 0, 0.8)),
+                                 box_part("glass", (2.0, 1.6, 0.5), "glass", (-0.3, 0, 1.55)),
+                                 box_part("tyre", (0.6, 0.25, 0.6), "rubber", (1.3, 0.95, 0.3))),
+                      pose @ _yaw(25.0))
+    return Scene((car, ground), speckle_seed=speckle_seed)
+
+
+def _yaw(deg):
+    t = math.radians(deg)
+    out = np.eye(4)
+    out[:2, :2] = [[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]]
+    return out
+
+
+POSE = look_at([5.5, 0.7, 1.25], [0, 0, 0.8])
+SETTINGS = TraceSettings(angular_step_deg=0.4, az_fov_deg=(-35, 35), el_fov_deg=(-35, 20), max_bounces=3)
+
+
+def _both(scene, settings, backend, monkeypatch):
+    fast = trace_paths(scene, RIG, POSE, settings, backend=backend)
+    monkeypatch.setattr(tracer, "_FORCE_NUMPY", True)
+    ref = trace_paths(scene, RIG, POSE, settings, backend=backend)
+    monkeypatch.setattr(tracer, "_FORCE_NUMPY", False)
+    return fast, ref
+
+
+def _assert_same(fast, ref):
+    assert len(ref) > 1000 and set(np.unique(ref.bounces)) == {1, 2, 3}
+    assert len(fast) == len(ref)
+    for field in ("object_id", "triangle_id", "bounces"):
+        assert np.array_equal(getattr(fast, field), getattr(ref, field)), field
+    for field in ("first_m", "last_m", "interior_m"):
+        assert np.max(np.abs(getattr(fast, field) - getattr(ref, field))) < 1e-9, field
+    scale = np.abs(ref.amplitude).max()
+    assert np.max(np.abs(fast.amplitude - ref.amplitude)) < 1e-9 * scale
+    p_fast, p_ref = (float(np.sum(np.abs(p.amplitude) ** 2)) for p in (fast, ref))
+    assert abs(p_fast / p_ref - 1) < 1e-9
+
+
+@pytest.mark.parametrize("floor_db", [-60.0, None])
+def test_compiled_tracer_gives_the_numpy_reference_paths(monkeypatch, floor_db):
+    scene = _scene()
+    caster = get_backend("embree").build(scene)
+    fast, ref = _both(scene, TraceSettings(**{**SETTINGS.__dict__, "power_floor_db": floor_db}), caster, monkeypatch)
+    _assert_same(fast, ref)
+
+
+@pytest.mark.skipif(mitsuba_unavailable_reason() is not None, reason=f"Mitsuba cannot run here: "
+                    f"{mitsuba_unavailable_reason()}")
+def test_compiled_tracer_gives_the_numpy_reference_paths_with_mitsuba(monkeypatch):
+    scene = _scene()
+    fast, ref = _both(scene, SETTINGS, get_backend("mitsuba").build(scene), monkeypatch)
+    _assert_same(fast, ref)
+
+
+def test_chunk_size_does_not_change_the_bytes(monkeypatch):
+    scene = _scene()
+    caster = get_backend("embree").build(scene)
+    runs = []
+    for min_rays, per_thread in ((4096, 4), (1000, 7), (1 << 20, 1)):
+        monkeypatch.setattr(tracer, "MIN_CHUNK_RAYS", min_rays)
+        monkeypatch.setattr(tracer, "CHUNKS_PER_THREAD", per_thread)
+        runs.append(trace_paths(scene, RIG, POSE, SETTINGS, backend=caster))
+    for other in runs[1:]:
+        for field in ("first_m", "last_m", "interior_m", "amplitude", "object_id", "triangle_id", "bounces"):
+            assert getattr(runs[0], field).tobytes() == getattr(other, field).tobytes(), field
+
+
+def test_speckle_hash_and_phase_match_the_numpy_definition():
+    rng = np.random.default_rng(3)
+    n = 2000
+    obj = rng.integers(0, 2000, n).astype(np.int32)
+    tri = rng.integers(0, 10 ** 6, n)
+    cells = rng.integers(-10 ** 6, 10 ** 6, (n, 3))
+    ref = speckle_phase(12345, obj, tri, cells)
+    for i in range(n):
+        h = shading.speckle_hash(np.uint64(12345), obj[i], tri[i], *(np.int64(c) for c in cells[i]))
+        assert float(h) * (2 * math.pi / 2 ** 53) == ref[i]
+        c, s = shading.cos_sin_turns(h)
+        assert abs(c - math.cos(ref[i])) < 2e-15 and abs(s - math.sin(ref[i])) < 2e-15
+    # quarter-turn boundaries
+    for h in (0, 1, 2 ** 51 - 1, 2 ** 51, 2 ** 52, 3 * 2 ** 51, 2 ** 53 - 1):
+        phase = h * (2 * math.pi / 2 ** 53)
+        c, s = shading.cos_sin_turns(np.uint64(h))
+        assert abs(c - math.cos(phase)) < 2e-15 and abs(s - math.sin(phase)) < 2e-15
