@@ -108,6 +108,13 @@ def _breakdown(meshes: str, quality: str) -> dict:
             "paths_per_view_max": int(np.max(paths_per_view)), "meshes": n}
 
 
+def _run(cmd: list[str]) -> dict:
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"benchmark case failed: {' '.join(cmd)}\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quality", default="default", choices=["draft", "default", "high"])
@@ -130,15 +137,13 @@ def main() -> None:
             print(f"{label}: {folder} not present, skipped")
             continue
         base = [sys.executable, __file__, "--quality", args.quality, "--orientations", str(args.orientations)]
-        out = subprocess.run(base + ["--breakdown", str(folder)], capture_output=True, text=True, check=True)
-        bd = json.loads(out.stdout.strip().splitlines()[-1])
+        bd = _run(base + ["--breakdown", str(folder)])
         stages = ", ".join(f"{k} {v:.3f}" for k, v in bd["per_sample_s"].items())
         print(f"{label} cars ({bd['meshes']} meshes): one worker, CPU-s per sample: {stages}; paths per view "
               f"median {bd['paths_per_view_median']:.0f}, max {bd['paths_per_view_max']}")
         rates = {}
         for w in args.workers:
-            out = subprocess.run(base + ["--case", str(folder), str(w)], capture_output=True, text=True, check=True)
-            r = json.loads(out.stdout.strip().splitlines()[-1])
+            r = _run(base + ["--case", str(folder), str(w)])
             rates[w] = r["samples_per_s"]
             print(f"  {w} worker(s): {r['samples']} samples in {r['seconds']:.1f} s = {r['samples_per_s']:.3f} "
                   f"samples/s ({1.0 / r['samples_per_s']:.2f} s wall, {r['cpu_s_per_sample']:.2f} CPU-s per "
