@@ -143,8 +143,6 @@ def _device(name: str):
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 def predict_command(checkpoint, data, out, split, batch_size, with_input, figures, device) -> None:
     """Write one PLY per sample (world frame, metres): the dense cloud G_p2p makes from the four views."""
-    import torch
-
     from rimr.models.cloud_figures import plot_cloud_rows
     from rimr.models.pointcloud_io import write_ply
     from rimr.models.stage2_task import predict_clouds
@@ -174,8 +172,6 @@ def predict_command(checkpoint, data, out, split, batch_size, with_input, figure
 def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxel_sizes, thresholds,
                     batch_size: int = 16, device: str = "auto") -> dict:
     """Scores of every checkpoint's generator and of the coarse input on one split: a metrics dict."""
-    import torch
-
     from rimr.models.cloud_metrics import score_cloud, summarize
     from rimr.models.stage2_task import predict_clouds
 

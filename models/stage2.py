@@ -46,10 +46,12 @@ class Stage2Config:
     norm: str = "batch"
     #: hidden width of D_p2p's scoring head (two FC layers in all)
     d_hidden: int = 512
-    #: folding decoder: points per coarse point are fold_grid**2; coarse points = m_points / fold_grid**2
+    #: folding decoder: an FC decoder gives fold_coarse_points, each unfolded into a fold_grid x fold_grid
+    #: patch, so it outputs fold_coarse_points * fold_grid**2 points (m_points is for the FC decoder)
+    fold_coarse_points: int = 256
     fold_grid: int = 4
     #: half-width in metres of the 2-D patch folded around each coarse point
-    fold_scale_m: float = 0.1
+    fold_scale_m: float = 0.2
     #: hidden widths of the folding MLP
     fold_hidden: tuple[int, ...] = (512, 512)
     #: loss weights (paper: 1, 100, 10); a variant switches the GAN or IoU term off
@@ -68,7 +70,8 @@ class Stage2Config:
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ConfigError(f"task.variant {self.variant!r} is unknown; known: {', '.join(VARIANTS)}")
-        for name in ("n_points", "m_points", "d_hidden", "fold_grid", "snapshot_samples"):
+        for name in ("n_points", "m_points", "d_hidden", "fold_coarse_points", "fold_grid",
+                     "snapshot_samples"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"task.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("mlp1", "mlp2", "fc_hidden", "fold_hidden"):
@@ -88,9 +91,6 @@ class Stage2Config:
             raise ConfigError(f"task.gt_points must be >= 0 (0 = all), got {self.gt_points}")
         if not self.iou_sharpness >= 1:
             raise ConfigError(f"task.iou_sharpness must be >= 1, got {self.iou_sharpness}")
-        if VARIANTS[self.variant].decoder == "folding" and self.m_points % (self.fold_grid ** 2):
-            raise ConfigError(f"task.m_points {self.m_points} must be a multiple of fold_grid**2 = "
-                              f"{self.fold_grid ** 2} for variant {self.variant!r}")
 
 
 def _shared_mlp(widths: tuple[int, ...], c_in: int) -> nn.Sequential:
@@ -149,15 +149,14 @@ class FCDecoder(nn.Module):
 class FoldingDecoder(nn.Module):
     """Coarse-to-fine decoder (PCN-style): FC coarse points, then a g x g patch folded around each.
 
-    Returns (fine [B, m, 3], coarse [B, m / g^2, 3]); the coarse cloud gets its own Chamfer term.
+    Returns (fine [B, c g^2, 3], coarse [B, c, 3]) for c = fold_coarse_points; the coarse cloud gets its
+    own Chamfer term.
     """
 
     def __init__(self, c_in: int, cfg: Stage2Config):
         super().__init__()
         g = cfg.fold_grid
-        if cfg.m_points % (g * g):
-            raise ConfigError(f"task.m_points {cfg.m_points} must be a multiple of fold_grid**2 = {g * g}")
-        self.coarse = FCDecoder(c_in, cfg.m_points // (g * g), cfg)
+        self.coarse = FCDecoder(c_in, cfg.fold_coarse_points, cfg)
         lin = torch.linspace(-cfg.fold_scale_m, cfg.fold_scale_m, g)
         grid = torch.stack(torch.meshgrid(lin, lin, indexing="ij"), dim=-1).reshape(1, g * g, 2)  # 1 g^2 2
         self.register_buffer("grid", grid, persistent=False)
@@ -228,7 +227,8 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("dpn", "fc", False, True, "Double-PointNet baseline: no discriminator"),
     Variant("cln", "fc", True, False, "Chamfer-loss baseline: no IoU term"),
     Variant("fold", "folding", False, True,
-            "ours: no discriminator (as in the authors' R2P), PCN-style coarse-to-fine folding decoder"),
+            "ours: no discriminator (as in the authors' R2P) and a PCN-style coarse-to-fine folding decoder "
+            "(fold_coarse_points x fold_grid**2 output points)"),
 )}
 
 

@@ -1,5 +1,4 @@
 """Differentiable Stage-2 losses: chunked Chamfer against brute force, soft voxel IoU against hard IoU."""
-import numpy as np
 import pytest
 import torch
 

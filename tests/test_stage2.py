@@ -11,7 +11,7 @@ from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
 
 TINY = ["task.n_points=64", "task.m_points=64", "task.mlp1=[16, 32]", "task.mlp2=[32, 64]",
-        "task.fc_hidden=[64, 64]", "task.d_hidden=32", "task.fold_grid=2", "task.fold_hidden=[32, 32]",
+        "task.fc_hidden=[64, 64]", "task.d_hidden=32", "task.fold_coarse_points=8", "task.fold_grid=2", "task.fold_hidden=[32, 32]",
         "optim.batch_size=4", "train.log_every=1", "train.image_every=0", "train.checkpoint_every=1000"]
 
 
@@ -36,7 +36,7 @@ def test_generator_and_discriminator_shapes():
     assert D(x, out["points"]).shape == (4,)
     G, D = build_networks(get_variant("fold"), tiny_config("fold").task)
     out = G(x)
-    assert D is None and out["points"].shape == (4, 64, 3) and out["coarse"].shape == (4, 16, 3)
+    assert D is None and out["points"].shape == (4, 32, 3) and out["coarse"].shape == (4, 8, 3)
 
 
 def test_encoder_is_permutation_invariant():
@@ -66,7 +66,7 @@ def test_variant_registry_and_config_checks():
     with pytest.raises(ConfigError, match="variant"):
         tiny_config("nope")
     with pytest.raises(ConfigError, match="fold_grid"):
-        tiny_config("fold", "task.m_points=63")
+        tiny_config("fold", "task.fold_grid=0")
 
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
@@ -228,7 +228,7 @@ def test_cli_train_predict_evaluate_end_to_end(tmp_path):
                               "--out", str(tmp_path / "pred")], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     plys = sorted((tmp_path / "pred").glob("*.ply"))
-    assert len(plys) == 2 and read_ply(plys[0])[0].shape == (64, 3)
+    assert len(plys) == 2 and read_ply(plys[0])[0].shape == (64, 3)  # m_points of the FC decoder
     res = runner.invoke(cli, ["evaluate", "stage2", "--checkpoint", *ckpts, "--data", str(data),
                               "--out", str(tmp_path / "eval")], catch_exceptions=False)
     assert res.exit_code == 0, res.output
