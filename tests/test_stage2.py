@@ -225,10 +225,16 @@ def test_cli_train_predict_evaluate_end_to_end(tmp_path):
                               str(tmp_path / "fold"), "--resume", "--max-steps", "3"], catch_exceptions=False)
     assert res.exit_code == 0 and "done at step 3" in res.output, res.output
     res = runner.invoke(cli, ["predict", "stage2", "--checkpoint", ckpts[0], "--data", str(data),
-                              "--out", str(tmp_path / "pred")], catch_exceptions=False)
+                              "--out", str(tmp_path / "pred"), "--with-input", "--figures", "1"], catch_exceptions=False)
     assert res.exit_code == 0, res.output
-    plys = sorted((tmp_path / "pred").glob("*.ply"))
+    plys = sorted((tmp_path / "pred").glob("sample-??????.ply"))
     assert len(plys) == 2 and read_ply(plys[0])[0].shape == (64, 3)  # m_points of the FC decoder
+    assert len(list((tmp_path / "pred").glob("*-input.ply"))) == 2 and len(list((tmp_path / "pred").glob("*.png"))) == 1
+    # PLY files are in the world frame: the GT written beside the prediction is the dataset's, uncentred
+    from rimr.dataset.shards import open_dataset
+    i = int(plys[0].stem.split("-")[1])
+    world_gt = open_dataset(data).read(i, ["object/points"])["object/points"]
+    assert np.allclose(read_ply(plys[0].with_name(plys[0].stem + "-gt.ply"))[0], world_gt, atol=1e-5)
     res = runner.invoke(cli, ["evaluate", "stage2", "--checkpoint", *ckpts, "--data", str(data),
                               "--out", str(tmp_path / "eval")], catch_exceptions=False)
     assert res.exit_code == 0, res.output
