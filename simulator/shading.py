@@ -7,6 +7,7 @@ arithmetic follows `simulator/tracer_numpy.py` (the reference) operation by oper
 agree with it to rounding (a few ulp from exp/sin/cos and summation order).
 
 Kernels:
+- `fan_rows`: the ray fan's directions and transmit gains (`simulator/fan.py`).
 - `primary_rays`: sensor-frame fan directions -> world directions (float64) and float32 rays.
 - `shade_hits`: closest hits of one bounce -> the continuing rays and the shadow-ray candidates.
 - `count_returns`, `emit_returns`: unblocked candidates -> how many path rows, then the rows (sensor
@@ -81,6 +82,60 @@ def cos_sin_turns(h):
     b = c if odd else s
     # quarter turn 0: (c, s), 1: (-s, c), 2: (-c, -s), 3: (s, -c)
     return a * (1.0 - 2.0 * (((q + 1) >> 1) & 1)), b * (1.0 - 2.0 * ((q >> 1) & 1))
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def fan_gain_one(cos_az, cos_el, q_az, q_el, floor):
+    """The separable cos^q pattern (`rig.AntennaPattern.relative_gain`) of a direction given by the
+    cosines of its azimuth and elevation."""
+    return max(max(cos_az, 0.0) ** q_az * max(cos_el, 0.0) ** q_el, floor)
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def rx_gain(d0, d1, d2, q_az, q_el, floor):
+    """`rig.AntennaPattern.relative_gain` of one sensor-frame direction (any length): the cosines of
+    az = atan2(x, z) and el = asin(-y / |d|) without the round trip through the angles."""
+    h = math.sqrt(d0 * d0 + d2 * d2)
+    cos_az = d2 / h if h > 0 else 1.0
+    u = min(max(-d1 / max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-300), -1.0), 1.0)
+    return fan_gain_one(cos_az, math.sqrt(1.0 - u * u), q_az, q_el, floor)
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def fan_rows(az_edges, s_edges, fa, fs, r0, r1, dirs, gain, q_az, q_el, floor, with_gain):
+    """Rows r0:r1 of the ray fan: directions into dirs [E * A, 3] and (with_gain) the transmit gain
+    into gain [E * A]; fa, fs [E, A] the places of the rays in their cells."""
+    n_az = az_edges.shape[0] - 1
+    for r in range(r0, r1):
+        ds = s_edges[r + 1] - s_edges[r]
+        for a in range(n_az):
+            az = az_edges[a] + fa[r, a] * (az_edges[a + 1] - az_edges[a])
+            s = s_edges[r] + fs[r, a] * ds
+            c = math.sqrt(1.0 - s * s)
+            ca = math.cos(az)
+            i = r * n_az + a
+            dirs[i, 0] = c * math.sin(az)
+            dirs[i, 1] = -s
+            dirs[i, 2] = c * ca
+            if with_gain:  # for these directions the pattern's azimuth and elevation are az and el
+                gain[i] = fan_gain_one(ca, c, q_az, q_el, floor)
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def rx_gains(blocked, c_p, w2s, q_az, q_el, floor):
+    """Receive gain [C] toward the candidates' points c_p [C, 3] (world; w2s world-to-sensor);
+    1 where blocked (not used)."""
+    n = blocked.shape[0]
+    out = np.ones(n)
+    for i in range(n):
+        if blocked[i]:
+            continue
+        p0, p1, p2 = c_p[i, 0], c_p[i, 1], c_p[i, 2]
+        d0 = (p0 * w2s[0, 0] + p1 * w2s[0, 1] + p2 * w2s[0, 2]) + w2s[0, 3]
+        d1 = (p0 * w2s[1, 0] + p1 * w2s[1, 1] + p2 * w2s[1, 2]) + w2s[1, 3]
+        d2 = (p0 * w2s[2, 0] + p1 * w2s[2, 1] + p2 * w2s[2, 2]) + w2s[2, 3]
+        out[i] = rx_gain(d0, d1, d2, q_az, q_el, floor)
+    return out
 
 
 @njit(nogil=True, cache=True)
@@ -182,7 +237,9 @@ def shade_hits(prim, t_in, recompute_t, primary, last, eye, org, dirw, rot, leng
         cos_s = w0 * n0 + w1 * n1 + w2 * n2
         cos_psi = m0 * w0 + m1 * w1 + m2 * w2
         base = wt * refl / (r_out * r_out)
-        p_spec = base * spec_norm[tri] * math.exp(kappa[tri] * (cos_psi - 1.0))
+        lobe = kappa[tri] * (cos_psi - 1.0)
+        # exp underflows to exactly 0 below -745.2: skip the call there (far off the mirror direction)
+        p_spec = base * spec_norm[tri] * (math.exp(lobe) if lobe > -746.0 else 0.0)
         p_diff = base * diff_norm[tri] * max(cos_s, 0.0)
         # the receive gain is <= 1: returns under the floor even at full gain need no shadow ray
         if cos_s > 0 and (ln + r_out) <= max_len and (p_spec + p_diff) * (SQ_DEG_SR / omega[r]) >= floor_w:

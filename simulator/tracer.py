@@ -44,7 +44,7 @@ from .paths import PathSet
 from .rig import Rig
 from .materials import fresnel_reflectance
 from .scene import Scene
-from . import tracer_numpy
+from . import fan, tracer_numpy
 from .tracer_numpy import _LUT_SIZE, SQ_DEG_SR, speckle_phase  # noqa: F401 (speckle_phase: public)
 
 try:
@@ -61,7 +61,7 @@ RAYS_PER_BLOCK = 32768
 #: the compiled path splits the fan into about this many chunks per thread (load balance) ...
 CHUNKS_PER_THREAD = 4
 #: ... of at least this many rays (per-call overhead)
-MIN_CHUNK_RAYS = 4096
+MIN_CHUNK_RAYS = 8192
 #: True: always take the numpy reference path (tests compare the two)
 _FORCE_NUMPY = False
 
@@ -128,47 +128,18 @@ def trace_settings(preset: str = "default", **overrides) -> TraceSettings:
         raise RimrError(f"trace settings: {exc}") from None
 
 
-@lru_cache(maxsize=8)
 def ray_fan(settings: TraceSettings) -> tuple[np.ndarray, np.ndarray]:
     """Sensor-frame unit directions [N, 3] and the solid angle of each ray's cell [N] (sum = FOV).
 
     Cells are equal steps in azimuth and elevation; a ray sits at a uniform (seeded) place in its
-    cell by solid angle. Cached per settings; the arrays are read-only.
+    cell by solid angle. Cached (`simulator/fan.py`); the arrays are read-only.
     """
-    step = math.radians(settings.step_deg)
-    az0, az1 = (math.radians(v) for v in settings.az_fov_deg)
-    el0, el1 = (math.radians(v) for v in settings.el_fov_deg)
-    n_az = max(1, int(math.ceil((az1 - az0) / step - 1e-9)))
-    n_el = max(1, int(math.ceil((el1 - el0) / step - 1e-9)))
-    az_edges = np.linspace(az0, az1, n_az + 1)
-    s_edges = np.sin(np.linspace(el0, el1, n_el + 1))  # cells equal in el, sampled uniformly in sin(el)
-    if settings.jitter:
-        rng = np.random.default_rng(settings.seed)
-        fa, fs = rng.random((n_el, n_az)), rng.random((n_el, n_az))
-    else:
-        fa = fs = np.full((n_el, n_az), 0.5)
-    az = az_edges[None, :-1] + fa * np.diff(az_edges)[None, :]  # El Az
-    s = s_edges[:-1, None] + fs * np.diff(s_edges)[:, None]
-    c = np.sqrt(1.0 - s ** 2)
-    dirs = np.stack([c * np.sin(az), -s, c * np.cos(az)], axis=-1).reshape(-1, 3)
-    omega = (np.diff(s_edges)[:, None] * np.diff(az_edges)[None, :]).reshape(-1)
-    dirs.setflags(write=False)
-    omega.setflags(write=False)
-    return dirs, omega
-
-
-@lru_cache(maxsize=8)
-def _fan_gain(settings: TraceSettings, antenna) -> np.ndarray:
-    g = antenna.relative_gain(ray_fan(settings)[0])
-    g.setflags(write=False)
-    return g
-
-
+    return fan.ray_fan_and_gain(settings, None)[:2]
 
 
 def _triangle_tables(caster, scene: Scene, settings: TraceSettings, freq_hz: float) -> dict:
     """Per-triangle material parameters and per-material Fresnel tables, cached on the caster."""
-    cache = caster.__dict__.setdefault("_rimr_tables", {})
+    cache = caster.__dict__.setdefault("_rimr_trace_tables", {})
     key = (freq_hz, settings.diffuse_fraction)
     if key not in cache:
         soup = scene.soup
@@ -206,6 +177,7 @@ class _Context:
     antenna: object
     eye32: np.ndarray | None = None
     scale: float = 1.0
+    gain_params: tuple | None = None  #: (q_az, q_el, floor) of the compiled receive gain, or None
 
 
 @lru_cache(maxsize=4)
@@ -256,9 +228,12 @@ def _trace_chunk(ctx: _Context, fan: tuple, lo: int, hi: int) -> list:
             if primary:  # a direct return comes back along its own ray: the fan's gain
                 gain = g0
             else:
-                free = ~blocked
-                gain = np.ones(len(c_o32))
-                gain[free] = ctx.antenna.relative_gain(transform_points(w2s, c_p[free]))
+                if ctx.gain_params is not None:
+                    gain = _shading.rx_gains(blocked, c_p, w2s, *ctx.gain_params)
+                else:
+                    free = ~blocked
+                    gain = np.ones(len(c_o32))
+                    gain[free] = ctx.antenna.relative_gain(transform_points(w2s, c_p[free]))
             count = _shading.count_returns(blocked, gain, primary, c_ps, c_pd, c_ray, om, ctx.floor_w)
             if count:
                 out[bounce - 1] = (count, (blocked, gain, primary, c_p, c_ps, c_pd, c_len, c_ray, c_tri, first,
@@ -315,24 +290,23 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
         floor_w = rig.receiver.noise_power_w(rig.chirp.sample_rate_hz) * 10.0 ** (settings.power_floor_db / 10.0)
     tab = _triangle_tables(caster, scene, settings, rig.chirp.start_freq_hz)
 
-    dirs_s, omega = ray_fan(settings)  # N 3, N
-    ctx = _Context(caster, scene, settings, tab, eye, rot, world_to_sensor, max_len, floor_w, rig.antenna,
-                   eye.astype(np.float32), scale)
-    gain0 = _fan_gain(settings, rig.antenna)
     threads = default_threads()
+    dirs_s, omega, gain0 = fan.ray_fan_and_gain(settings, rig.antenna, threads)  # N 3, N, N
+    ctx = _Context(caster, scene, settings, tab, eye, rot, world_to_sensor, max_len, floor_w, rig.antenna,
+                   eye.astype(np.float32), scale, fan.compiled_gain(rig.antenna))
     n = len(omega)
     # every ray is traced on its own and each stage keeps ray order, so the output (bounce-major,
     # then ray order) and its bytes do not depend on how the rays are split into chunks and threads
     if _shading is not None and not _FORCE_NUMPY:
         size = min(getattr(caster, "block_rays", RAYS_PER_BLOCK),
                    max(MIN_CHUNK_RAYS, -(-n // (CHUNKS_PER_THREAD * threads))))
-        fan = (dirs_s, omega, gain0, scale)
+        fan_arrays = (dirs_s, omega, gain0, scale)
         edges = list(range(0, n, size)) + [n]
         jobs = list(zip(edges[:-1], edges[1:]))
         if threads > 1 and len(jobs) > 1:
-            results = list(_pool(threads).map(lambda ab: _trace_chunk(ctx, fan, *ab), jobs))
+            results = list(_pool(threads).map(lambda ab: _trace_chunk(ctx, fan_arrays, *ab), jobs))
         else:
-            results = [_trace_chunk(ctx, fan, *ab) for ab in jobs]
+            results = [_trace_chunk(ctx, fan_arrays, *ab) for ab in jobs]
         pending = [(b + 1, r[b]) for b in range(settings.max_bounces) for r in results if r[b] is not None]
         paths = _emit(ctx, pending, threads)
     else:

@@ -111,3 +111,28 @@ def test_speckle_hash_and_phase_match_the_numpy_definition():
         phase = h * (2 * math.pi / 2 ** 53)
         c, s = shading.cos_sin_turns(np.uint64(h))
         assert abs(c - math.cos(phase)) < 2e-15 and abs(s - math.sin(phase)) < 2e-15
+
+
+def test_compiled_fan_and_gains_match_numpy(monkeypatch):
+    from rimr.simulator import fan
+    settings = TraceSettings(angular_step_deg=1.0, seed=7)
+    antenna = RIG.antenna
+    dirs, omega, gain = fan.ray_fan_and_gain(settings, antenna, threads=2)
+    assert fan.compiled_gain(antenna) is not None  # the compiled gain is in use for the rig's pattern
+    assert np.allclose(gain, antenna.relative_gain(dirs), rtol=1e-12, atol=0)
+    monkeypatch.setattr(fan, "_shading", None)  # the numpy construction
+    fan._fan.cache_clear()
+    ref_dirs, ref_omega, ref_gain = fan.ray_fan_and_gain(settings, antenna)
+    fan._fan.cache_clear()
+    assert np.max(np.abs(dirs - ref_dirs)) < 1e-15 and np.array_equal(omega, ref_omega)
+    assert np.array_equal(ref_gain, antenna.relative_gain(ref_dirs))
+
+
+def test_fan_cache_keys_on_the_seed_only_with_jitter():
+    from rimr.simulator import fan
+    a = fan.ray_fan_and_gain(TraceSettings(angular_step_deg=1.0, seed=1), RIG.antenna)
+    b = fan.ray_fan_and_gain(TraceSettings(angular_step_deg=1.0, seed=2), RIG.antenna)
+    assert not np.array_equal(a[0], b[0]) and a[1] is b[1]  # new directions, shared solid angles
+    c = fan.ray_fan_and_gain(TraceSettings(angular_step_deg=1.0, seed=1, jitter=False), RIG.antenna)
+    d = fan.ray_fan_and_gain(TraceSettings(angular_step_deg=1.0, seed=2, jitter=False), RIG.antenna)
+    assert c[0] is d[0] and c[2] is d[2]  # one cached fan for every seed
