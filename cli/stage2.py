@@ -170,8 +170,15 @@ def predict_command(checkpoint, data, out, split, batch_size, with_input, figure
 
 
 def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxel_sizes, thresholds,
-                    batch_size: int = 16, device: str = "auto") -> dict:
-    """Scores of every checkpoint's generator and of the coarse input on one split: a metrics dict."""
+                    batch_size: int = 16, device: str = "auto", output_points: int | None = None) -> dict:
+    """Scores of every checkpoint's generator and of the coarse input on one split: a metrics dict.
+
+    output_points: farthest-point resample every output to this many points first (seeded), so methods
+    with different output sizes are compared at the same density.
+    """
+    import numpy as np
+
+    from rimr.dataset.stage2 import resample
     from rimr.models.cloud_metrics import score_cloud, summarize
     from rimr.models.stage2_task import predict_clouds
 
@@ -187,8 +194,10 @@ def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxe
         for batch in _batches(ds, batch_size):
             pred = predict_clouds(G, batch["coarse"].to(dev)).cpu()
             for b in range(pred.shape[0]):
-                gt = batch["gt"][b]
-                scores.append(score_cloud(pred[b], gt, voxel_sizes, thresholds))
+                gt, p = batch["gt"][b], pred[b].numpy()
+                if output_points is not None:
+                    p = resample(p, output_points, "fps", np.random.default_rng(int(batch["index"][b])))
+                scores.append(score_cloud(p, gt, voxel_sizes, thresholds))
                 if coarse_scores is None:
                     inputs.append(score_cloud(batch["coarse"][b], gt, voxel_sizes, thresholds))
         if coarse_scores is None:
@@ -196,11 +205,13 @@ def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxe
         results[name] = summarize(scores)
         results[name]["checkpoint"] = str(ckpt_path)
         results[name]["step"] = step
+        results[name]["output_points"] = int(output_points or pred.shape[1])
         order.append(name)
     results["coarse_input"] = summarize(coarse_scores[0])
     results["coarse_input"]["n_points"] = coarse_scores[1]
     results["meta"] = {"data": str(data), "split": split or "all", "voxel_sizes_m": list(voxel_sizes),
-                       "thresholds_m": list(thresholds), "convention": CONVENTION, "methods": order + ["coarse_input"]}
+                       "thresholds_m": list(thresholds), "convention": CONVENTION, "methods": order + ["coarse_input"],
+                       "output_points": output_points}
     results["paper_table_ii"] = PAPER_TABLE_II
     return results
 
@@ -209,13 +220,14 @@ def markdown_table(results: dict) -> str:
     """The evaluation as a Markdown table, with the paper's Table II beside it."""
     meta = results["meta"]
     vs, ts = meta["voxel_sizes_m"], meta["thresholds_m"]
-    head = (["method", "n", "CD mean (m)", "CD std", "CD median"] + [f"IoU@{v:g} m" for v in vs]
+    head = (["method", "samples", "points", "CD mean (m)", "CD std", "CD median"] + [f"IoU@{v:g} m" for v in vs]
             + [f"F@{t:g} m" for t in ts])
     lines = [f"Stage 2 on {meta['data']} (split {meta['split']})", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name in meta["methods"]:
         r = results[name]
-        row = [name, str(r["count"]), f"{r['chamfer_m']['mean']:.4f}", f"{r['chamfer_m']['std']:.4f}",
+        pts = r.get("output_points", r.get("n_points", ""))
+        row = [name, str(r["count"]), str(pts), f"{r['chamfer_m']['mean']:.4f}", f"{r['chamfer_m']['std']:.4f}",
                f"{r['chamfer_m']['median']:.4f}"] + [f"{r['iou'][f'{v:g}']:.4f}" for v in vs] \
             + [f"{r['fscore'][f'{t:g}']:.4f}" for t in ts]
         lines.append("| " + " | ".join(row) + " |")
@@ -238,14 +250,16 @@ def markdown_table(results: dict) -> str:
               help="Write OUT/metrics.json and OUT/metrics.md.")
 @click.option("--voxel-sizes", default="0.05,0.1,0.2", show_default=True, help="IoU voxel edges, metres.")
 @click.option("--thresholds", default="0.02,0.05,0.1", show_default=True, help="F-score thresholds, metres.")
+@click.option("--output-points", type=int, default=None,
+              help="Farthest-point resample every output to this many points (compare at equal density).")
 @click.option("--batch-size", type=int, default=16, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-def evaluate_command(checkpoints, more_checkpoints, data, split, out, voxel_sizes, thresholds, batch_size,
-                     device) -> None:
+def evaluate_command(checkpoints, more_checkpoints, data, split, out, voxel_sizes, thresholds, output_points,
+                     batch_size, device) -> None:
     """Chamfer, voxel IoU and F-score of each checkpoint and of the coarse input, beside the paper's Table II."""
     results = evaluate_clouds(list(checkpoints) + list(more_checkpoints), data, None if split == "all" else split,
                               _floats(voxel_sizes, "--voxel-sizes"), _floats(thresholds, "--thresholds"),
-                              batch_size, device)
+                              batch_size, device, output_points)
     table = markdown_table(results)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

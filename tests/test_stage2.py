@@ -244,3 +244,7 @@ def test_cli_train_predict_evaluate_end_to_end(tmp_path):
         assert m["count"] == 2 and m["chamfer_m"]["mean"] > 0 and "std" in m["chamfer_m"]
         assert set(m["iou"]) == {"0.05", "0.1", "0.2"} and set(m["fscore"]) == {"0.02", "0.05", "0.1"}
     assert "| coarse_input |" in res.output and "3DRIMR cars" in res.output
+    assert metrics["fold"]["output_points"] == 32 and metrics["3drimr"]["output_points"] == 64
+    res = runner.invoke(cli, ["evaluate", "stage2", "--checkpoint", ckpts[1], "--data", str(data),
+                              "--output-points", "16", "--out", str(tmp_path / "eval16")], catch_exceptions=False)
+    assert json.loads((tmp_path / "eval16" / "metrics.json").read_text())["fold"]["output_points"] == 16
