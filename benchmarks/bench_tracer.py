@@ -7,13 +7,18 @@ For each mesh (loaded with its folder's sidecar, placed by the `cars` scenario) 
 1. trace one view with the Embree backend, recording every ray batch the tracer casts;
 2. replay exactly those batches through embreex's own `EmbreeScene.run` (float32 arrays ready, same
    thread split) and through Mitsuba's `ray_intersect_preliminary` / `ray_test`;
-3. report rays/s of the whole tracer and of the raw casts, and their ratio (target >= 0.7).
+3. report rays/s of the whole tracer and of the raw casts, and their ratio (target >= 0.7), in
+   wall time on the default threads and in CPU time on one thread (robust on a loaded machine),
+   and the tracer's time when every view brings a new jitter seed (as dataset generation does).
 Then: time of one car view at the default density, and its growth with ray density and bounces.
 Times are the best of `--repeats` interleaved runs on whatever machine runs this; compare ratios, not seconds.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import itertools
+import os
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -61,16 +66,30 @@ class Recorder:
         return sum(len(b[1]) for b in self.batches)
 
 
-def _best_times(fns, repeats: int) -> list[float]:
-    """Best-of-`repeats` wall time of each callable, run interleaved so that load from other
-    processes on a shared machine hits all of them alike (the minimum is the least disturbed run)."""
+def _best_times(fns, repeats: int, clock=time.perf_counter) -> list[float]:
+    """Best-of-`repeats` time (wall by default) of each callable, run interleaved so that load from
+    other processes on a shared machine hits all of them alike (the minimum is the least disturbed run)."""
     best = [float("inf")] * len(fns)
     for _ in range(repeats):
         for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            best[i] = min(best[i], time.perf_counter() - t0)
+            best[i] = min(best[i], clock() - t0)
     return best
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """The tracer on the calling thread only (RIMR_RAY_THREADS=1) for the duration."""
+    old = os.environ.get("RIMR_RAY_THREADS")
+    os.environ["RIMR_RAY_THREADS"] = "1"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["RIMR_RAY_THREADS"]
+        else:
+            os.environ["RIMR_RAY_THREADS"] = old
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -118,10 +137,17 @@ def raw_embree(scene, batches, threads: int, full_output: bool = False):
 
 
 def raw_mitsuba(scene, batches):
-    """A callable replaying the batches through Mitsuba directly (rays built beforehand)."""
+    """A callable casting the recorded rays through Mitsuba directly: all closest-hit rays in one
+    `ray_intersect_preliminary`, all shadow rays in one `ray_test` (rays built beforehand)."""
     caster = get_backend("mitsuba").build(scene)  # only for its Mitsuba scene and ray packing
     mi_scene = caster._scene
-    prepared = [(kind, caster._rays(o, d, t)) for kind, o, d, t in batches]
+    prepared = []
+    for kind in ("hit", "occ"):
+        sel = [b for b in batches if b[0] == kind and len(b[1])]
+        if sel:
+            t = np.concatenate([np.full(len(b[1]), 1e30) if b[3] is None else b[3] for b in sel])
+            prepared.append((kind, caster._rays(np.concatenate([b[1] for b in sel]),
+                                                np.concatenate([b[2] for b in sel]), t)))
 
     def run():
         for kind, ray in prepared:
@@ -141,13 +167,24 @@ def bench_mesh(path: Path, rig, settings: TraceSettings, repeats: int, with_mits
     rec = Recorder(caster)
     trace_paths(scene, rig, pose, settings, backend=rec)
     rays = rec.rays
-    t_trace, t_raw, t_full = _best_times([lambda: trace_paths(scene, rig, pose, settings, backend=caster),
-                                          raw_embree(scene, rec.batches, caster.threads),
-                                          raw_embree(scene, rec.batches, caster.threads, True)], repeats)
-    row = {"mesh": path.name, "triangles": len(scene.soup.triangles), "rays": rays, "paths": None,
+    seeds = itertools.count(1000)
+
+    def trace():
+        return trace_paths(scene, rig, pose, settings, backend=caster)
+
+    def trace_new_seed():  # as dataset generation does: every view has its own jitter seed
+        return trace_paths(scene, rig, pose, replace(settings, seed=next(seeds)), backend=caster)
+    t_trace, t_raw, t_full, t_seed = _best_times([trace, raw_embree(scene, rec.batches, caster.threads),
+                                                  raw_embree(scene, rec.batches, caster.threads, True),
+                                                  trace_new_seed], repeats)
+    # CPU seconds on one thread (process time): what other processes on a shared machine do to the
+    # wall clock does not count, only what they do to the caches
+    with _one_thread():
+        c_trace, c_raw = _best_times([trace, raw_embree(scene, rec.batches, 1)], repeats, time.process_time)
+    row = {"mesh": path.name, "triangles": len(scene.soup.triangles), "rays": rays, "paths": len(trace()),
            "trace_s": t_trace, "raw_embree_s": t_raw, "ratio_embree": t_raw / t_trace,
-           "raw_full_s": t_full, "ratio_full": t_full / t_trace}
-    row["paths"] = len(trace_paths(scene, rig, pose, settings, backend=caster))
+           "raw_full_s": t_full, "ratio_full": t_full / t_trace, "trace_new_seed_s": t_seed,
+           "cpu_trace_s": c_trace, "cpu_raw_s": c_raw, "ratio_cpu": c_raw / c_trace}
     if with_mitsuba:
         mcaster = get_backend("mitsuba").build(scene)
         trace_paths(scene, rig, pose, settings, backend=mcaster)  # JIT warm-up
@@ -175,9 +212,10 @@ def main(argv=None) -> int:
     print(f"# default settings: step {settings.step_deg} deg, FOV az {settings.az_fov_deg} el "
           f"{settings.el_fov_deg}, max_bounces {settings.max_bounces}; embree threads "
           f"{get_backend('embree').build(_tiny_scene()).threads}")
-    print("| mesh | triangles | rays cast | paths | tracer s | raw embree s (primID) | raw/tracer | "
-          "raw embree s (output=1) | raw/tracer | tracer (mitsuba) s | raw mitsuba s | raw/tracer |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| mesh | triangles | rays cast | paths | tracer s (Mrays/s) | raw embree s (primID) | raw/tracer | "
+          "raw embree s (output=1) | raw/tracer | 1 thread CPU s: tracer / raw | raw/tracer | "
+          "tracer s, new seed | tracer (mitsuba) s | raw mitsuba s | raw/tracer |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     first_scene_path = None
     for folder in folders:
         if not folder.is_dir():
@@ -189,9 +227,10 @@ def main(argv=None) -> int:
             r = bench_mesh(path, rig, settings, args.repeats, reason is None)
             m = (f"{r['mitsuba_trace_s']:.3f} | {r['raw_mitsuba_s']:.3f} | {r['ratio_mitsuba']:.2f}"
                  if "ratio_mitsuba" in r else "- | - | -")
-            print(f"| {r['mesh']} | {r['triangles']} | {r['rays']} | {r['paths']} | {r['trace_s']:.3f} | "
-                  f"{r['raw_embree_s']:.3f} | {r['ratio_embree']:.2f} | {r['raw_full_s']:.3f} | "
-                  f"{r['ratio_full']:.2f} | {m} |", flush=True)
+            print(f"| {r['mesh']} | {r['triangles']} | {r['rays']} | {r['paths']} | {r['trace_s']:.4f} "
+                  f"({r['rays'] / r['trace_s'] / 1e6:.1f}) | {r['raw_embree_s']:.4f} | {r['ratio_embree']:.2f} | "
+                  f"{r['raw_full_s']:.4f} | {r['ratio_full']:.2f} | {r['cpu_trace_s']:.4f} / {r['cpu_raw_s']:.4f} | "
+                  f"{r['ratio_cpu']:.2f} | {r['trace_new_seed_s']:.4f} | {m} |", flush=True)
     if first_scene_path is None:
         return 1
     asset = load_mesh(first_scene_path)

@@ -298,8 +298,10 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
     # every ray is traced on its own and each stage keeps ray order, so the output (bounce-major,
     # then ray order) and its bytes do not depend on how the rays are split into chunks and threads
     if _shading is not None and not _FORCE_NUMPY:
-        size = min(getattr(caster, "block_rays", RAYS_PER_BLOCK),
-                   max(MIN_CHUNK_RAYS, -(-n // (CHUNKS_PER_THREAD * threads))))
+        if hasattr(caster, "intersect_prim"):  # Embree: chunks on the threads
+            size = min(caster.block_rays, max(MIN_CHUNK_RAYS, -(-n // (CHUNKS_PER_THREAD * threads))))
+        else:  # e.g. Mitsuba: every call is a kernel launch over all its rays
+            size = getattr(caster, "block_rays", RAYS_PER_BLOCK)
         fan_arrays = (dirs_s, omega, gain0, scale)
         edges = list(range(0, n, size)) + [n]
         jobs = list(zip(edges[:-1], edges[1:]))
