@@ -190,6 +190,16 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     return _pool_for(threads, os.getpid())
 
 
+def _read_only(*arrays) -> list:
+    """Read-only views: the kernels then see one array type at every bounce (one compilation each)."""
+    out = []
+    for a in arrays:
+        v = a.view()
+        v.setflags(write=False)
+        out.append(v)
+    return out
+
+
 def _trace_chunk(ctx: _Context, fan: tuple, lo: int, hi: int) -> list:
     """Rays lo:hi of the fan through all bounces with the compiled kernels; per bounce None or
     (number of returns, the first arguments of `shading.emit_returns`), which writes them later."""
@@ -215,8 +225,9 @@ def _trace_chunk(ctx: _Context, fan: tuple, lo: int, hi: int) -> list:
             prim, t_in = caster.intersect_prim(o32, d32, tmax), length
         else:
             hits = caster.intersect(o32, d32, tmax)
-            prim, t_in = hits.triangle, hits.t
+            prim, t_in = hits.triangle.astype(np.int32), hits.t
         primary = bounce == 1
+        prim, t_in, org, dirw, length, weight, ray = _read_only(prim, t_in, org, dirw, length, weight, ray)
         state, cand = _shading.shade_hits(
             prim, t_in, fast, primary, bounce == settings.max_bounces, eye, org, dirw, ctx.rot, length, weight,
             ctx.scale, ray, first, first_len, om, tab["v0"], tab["normals"], tab["lut_row"], tab["lut"], tab["kd"],
@@ -234,6 +245,7 @@ def _trace_chunk(ctx: _Context, fan: tuple, lo: int, hi: int) -> list:
                     free = ~blocked
                     gain = np.ones(len(c_o32))
                     gain[free] = ctx.antenna.relative_gain(transform_points(w2s, c_p[free]))
+            gain = _read_only(gain)[0]
             count = _shading.count_returns(blocked, gain, primary, c_ps, c_pd, c_ray, om, ctx.floor_w)
             if count:
                 out[bounce - 1] = (count, (blocked, gain, primary, c_p, c_ps, c_pd, c_len, c_ray, c_tri, first,
