@@ -173,7 +173,8 @@ def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxe
                     batch_size: int = 16, device: str = "auto", output_points: int | None = None) -> dict:
     """Scores of every checkpoint's generator and of the coarse input on one split: a metrics dict.
 
-    output_points: farthest-point resample every output to this many points first (seeded), so methods
+    output_points: resample every output to this many points first (random, seeded; farthest-point
+    sampling would favour outliers), so methods
     with different output sizes are compared at the same density.
     """
     import numpy as np
@@ -196,7 +197,7 @@ def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxe
             for b in range(pred.shape[0]):
                 gt, p = batch["gt"][b], pred[b].numpy()
                 if output_points is not None:
-                    p = resample(p, output_points, "fps", np.random.default_rng(int(batch["index"][b])))
+                    p = resample(p, output_points, "random", np.random.default_rng(int(batch["index"][b])))
                 scores.append(score_cloud(p, gt, voxel_sizes, thresholds))
                 if coarse_scores is None:
                     inputs.append(score_cloud(batch["coarse"][b], gt, voxel_sizes, thresholds))
@@ -251,7 +252,7 @@ def markdown_table(results: dict) -> str:
 @click.option("--voxel-sizes", default="0.05,0.1,0.2", show_default=True, help="IoU voxel edges, metres.")
 @click.option("--thresholds", default="0.02,0.05,0.1", show_default=True, help="F-score thresholds, metres.")
 @click.option("--output-points", type=int, default=None,
-              help="Farthest-point resample every output to this many points (compare at equal density).")
+              help="Randomly resample every output to this many points (compare at equal density).")
 @click.option("--batch-size", type=int, default=16, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 def evaluate_command(checkpoints, more_checkpoints, data, split, out, voxel_sizes, thresholds, output_points,
