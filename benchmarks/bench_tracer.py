@@ -32,6 +32,7 @@ from rimr.simulator.backends.mitsuba import mitsuba_unavailable_reason
 from rimr.simulator.meshio import list_meshes, load_mesh
 from rimr.simulator.rig import load_rig
 from rimr.simulator.scenarios import build_scene, load_scenario
+from rimr.simulator import tracer
 from rimr.simulator.tracer import TraceSettings, trace_paths, trace_settings
 
 
@@ -174,9 +175,15 @@ def bench_mesh(path: Path, rig, settings: TraceSettings, repeats: int, with_mits
 
     def trace_new_seed():  # as dataset generation does: every view has its own jitter seed
         return trace_paths(scene, rig, pose, replace(settings, seed=next(seeds)), backend=caster)
-    t_trace, t_raw, t_full, t_seed = _best_times([trace, raw_embree(scene, rec.batches, caster.threads),
-                                                  raw_embree(scene, rec.batches, caster.threads, True),
-                                                  trace_new_seed], repeats)
+    def trace_numpy():  # the numpy reference path: the per-hit work as it was before the kernels
+        tracer._FORCE_NUMPY = True
+        try:
+            return trace()
+        finally:
+            tracer._FORCE_NUMPY = False
+    t_trace, t_raw, t_full, t_seed, t_numpy = _best_times([trace, raw_embree(scene, rec.batches, caster.threads),
+                                                           raw_embree(scene, rec.batches, caster.threads, True),
+                                                           trace_new_seed, trace_numpy], repeats)
     # CPU seconds on one thread (process time): what other processes on a shared machine do to the
     # wall clock does not count, only what they do to the caches
     with _one_thread():
@@ -184,7 +191,8 @@ def bench_mesh(path: Path, rig, settings: TraceSettings, repeats: int, with_mits
     row = {"mesh": path.name, "triangles": len(scene.soup.triangles), "rays": rays, "paths": len(trace()),
            "trace_s": t_trace, "raw_embree_s": t_raw, "ratio_embree": t_raw / t_trace,
            "raw_full_s": t_full, "ratio_full": t_full / t_trace, "trace_new_seed_s": t_seed,
-           "cpu_trace_s": c_trace, "cpu_raw_s": c_raw, "ratio_cpu": c_raw / c_trace}
+           "cpu_trace_s": c_trace, "cpu_raw_s": c_raw, "ratio_cpu": c_raw / c_trace,
+           "numpy_s": t_numpy, "ratio_numpy": t_raw / t_numpy}
     if with_mitsuba:
         mcaster = get_backend("mitsuba").build(scene)
         trace_paths(scene, rig, pose, settings, backend=mcaster)  # JIT warm-up
@@ -214,8 +222,8 @@ def main(argv=None) -> int:
           f"{get_backend('embree').build(_tiny_scene()).threads}")
     print("| mesh | triangles | rays cast | paths | tracer s (Mrays/s) | raw embree s (primID) | raw/tracer | "
           "raw embree s (output=1) | raw/tracer | 1 thread CPU s: tracer / raw | raw/tracer | "
-          "tracer s, new seed | tracer (mitsuba) s | raw mitsuba s | raw/tracer |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "tracer s, new seed | numpy path s (before) | raw/numpy | tracer (mitsuba) s | raw mitsuba s | raw/tracer |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     first_scene_path = None
     for folder in folders:
         if not folder.is_dir():
@@ -230,7 +238,8 @@ def main(argv=None) -> int:
             print(f"| {r['mesh']} | {r['triangles']} | {r['rays']} | {r['paths']} | {r['trace_s']:.4f} "
                   f"({r['rays'] / r['trace_s'] / 1e6:.1f}) | {r['raw_embree_s']:.4f} | {r['ratio_embree']:.2f} | "
                   f"{r['raw_full_s']:.4f} | {r['ratio_full']:.2f} | {r['cpu_trace_s']:.4f} / {r['cpu_raw_s']:.4f} | "
-                  f"{r['ratio_cpu']:.2f} | {r['trace_new_seed_s']:.4f} | {m} |", flush=True)
+                  f"{r['ratio_cpu']:.2f} | {r['trace_new_seed_s']:.4f} | {r['numpy_s']:.4f} | {r['ratio_numpy']:.2f} | "
+                  f"{m} |", flush=True)
     if first_scene_path is None:
         return 1
     asset = load_mesh(first_scene_path)
