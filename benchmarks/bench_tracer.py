@@ -188,7 +188,7 @@ def bench_mesh(path: Path, rig, settings: TraceSettings, repeats: int, with_mits
     # wall clock does not count, only what they do to the caches
     with _one_thread():
         c_trace, c_raw = _best_times([trace, raw_embree(scene, rec.batches, 1)], repeats, time.process_time)
-    row = {"mesh": path.name, "triangles": len(scene.soup.triangles), "rays": rays, "paths": len(trace()),
+    row = {"mesh": f"{path.parent.name}/{path.name}", "triangles": len(scene.soup.triangles), "rays": rays, "paths": len(trace()),
            "trace_s": t_trace, "raw_embree_s": t_raw, "ratio_embree": t_raw / t_trace,
            "raw_full_s": t_full, "ratio_full": t_full / t_trace, "trace_new_seed_s": t_seed,
            "cpu_trace_s": c_trace, "cpu_raw_s": c_raw, "ratio_cpu": c_raw / c_trace,
