@@ -8,18 +8,21 @@ tau = L / c, the complex IF sample n is
 summed over all paths. The last term is the residual video phase. Path lengths are exact per antenna:
 the first leg starts at that antenna's TX, the last leg ends at its RX (`PathSet.total_length_m`).
 
-Two implementations give the same numbers:
+Three implementations give the same numbers:
 - ``method="direct"``: the float64 sum over paths and samples, chunked; the reference in tests.
 - ``method="fast"`` (default): for each antenna the sum over paths is a type-1 non-uniform FFT,
   x_n = sum_p c_p exp(i n theta_p) with theta_p = 2 pi S tau_p / fs and
   c_p = a_p exp(j 2 pi (f0 tau_p - S tau_p^2 / 2)); one finufft type-1 transform per antenna keeps
   every antenna's own delays, so range migration across a SAR aperture is exact, not expanded.
-  theta of paths far beyond the maximum range is wrapped into [-pi, pi): the samples are integer
-  multiples of theta, so this is exact and reproduces their aliasing, as on the real sensor.
-  Work runs on blocks of at most 65536 antenna x path values (paths in blocks whose NUFFTs are
-  summed, antennas in chunks), so beyond the path set itself it needs a few MiB for any number of
-  paths x antennas, and its elementwise passes stay in cache. Its relative error against the direct
-  sum is about 1e-9 (finufft tolerance `FAST_EPS`); the tests hold it to 1e-5.
+  theta is wrapped into [-pi, pi): the samples are integer multiples of theta, so this is exact and
+  reproduces the aliasing of returns beyond the maximum range, as on the real sensor. Per antenna
+  and block of 65536 paths one compiled (numba) loop computes the exact delays, theta and the
+  strengths (its own branch-free float64 cos/sin, ~1e-15), straight into cache-sized buffers that
+  finufft reads; NUFFTs of path blocks are summed, so beyond the path set it needs ~1.5 MiB a
+  thread for any number of paths x antennas. Antennas are split over `nthreads` threads, each
+  antenna's sum in a fixed order, so the bytes do not depend on the thread count. Its relative
+  error against the direct sum is about 5e-10 (finufft tolerance `FAST_EPS`); tests hold it to 1e-5.
+- ``method="nufft-basic"``: the first fast method (numpy passes, finufft threads), for benchmarks.
 
 The IF power |a|^2 equals the received RF power (unit mixer conversion gain); noise and ADC full
 scale refer to the same point.
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 
 import numpy as np
 
@@ -67,8 +71,9 @@ def synthesize_if(paths: PathSet, rig: Rig, *, method: str = "fast", tx_m: np.nd
 
     paths: sensor-frame paths, P of them. tx_m, rx_m: [A, 3] antenna positions (default: the rig's
     virtual elements, slider stops included); pass a subset to synthesize only those antennas.
-    method: "fast" (finufft, default) or "direct" (exact float64 sum). Both compute in float64 and
-    return `dtype` [A, N]. nthreads: finufft threads (None: its default, OMP_NUM_THREADS).
+    method: "fast" (finufft, default), "direct" (exact float64 sum) or "nufft-basic" (the earlier fast
+    method). All compute in float64 and return `dtype` [A, N]. nthreads: threads over antennas for
+    "fast" (finufft's own threads for "nufft-basic"); None: OMP_NUM_THREADS, else all cores.
     """
     tx, rx = _antennas(rig, tx_m, rx_m)
     paths = _nonzero(paths)
@@ -80,8 +85,10 @@ def synthesize_if(paths: PathSet, rig: Rig, *, method: str = "fast", tx_m: np.nd
         _direct(paths, rig, tx, rx, out)
     elif method == "fast":
         _fast(paths, rig, tx, rx, out, eps, nthreads)
+    elif method == "nufft-basic":
+        _fast_basic(paths, rig, tx, rx, out, eps, nthreads)
     else:
-        raise ValueError(f"method must be 'fast' or 'direct', got {method!r}")
+        raise ValueError(f"method must be 'fast', 'nufft-basic' or 'direct', got {method!r}")
     return out.astype(dtype, copy=False)
 
 
@@ -146,7 +153,8 @@ def _direct(paths: PathSet, rig: Rig, tx, rx, out) -> None:
             out[a] += paths.amplitude[s:s + path_chunk] @ np.exp(2j * np.pi * cycles)
 
 
-def _fast(paths: PathSet, rig: Rig, tx, rx, out, eps: float, nthreads: int | None) -> None:
+def _fast_basic(paths: PathSet, rig: Rig, tx, rx, out, eps: float, nthreads: int | None) -> None:
+    """The first fast method (numpy passes per block, then one NUFFT per antenna); kept for the benchmark."""
     import finufft  # imported here: only the fast path needs the compiled library
 
     c = rig.chirp
@@ -183,6 +191,118 @@ def _fast(paths: PathSet, rig: Rig, tx, rx, out, eps: float, nthreads: int | Non
             for i in range(len(tau)):
                 plan.setpts(theta[i])
                 out[s + i] += plan.execute(strength[i])
+
+
+# --- the default fast method: a compiled pre-pass per antenna, one NUFFT per antenna and block -----
+#: paths per block of the default fast method: one NUFFT call each; its buffers (24 bytes a path per
+#: thread, 1.5 MiB) stay in cache, and finufft's per-call cost is spread over many points
+_PATH_BLOCK = 1 << 16
+# 2 pi in three parts: the first two have 27 significant bits, so n * part is exact for |n| < 2^26
+_TWO_PI_1 = 6.283185303211212
+_TWO_PI_2 = 3.968374295837407e-09
+_TWO_PI_3 = 2.2884754904439327e-17
+
+
+def _prepass_kernel():
+    """The compiled per-(antenna, path) pre-pass (numba is imported on first use only)."""
+    global _PREPASS
+    if _PREPASS is None:
+        from numba import njit
+
+        two_pi_1, two_pi_2, two_pi_3 = _TWO_PI_1, _TWO_PI_2, _TWO_PI_3
+
+        @njit(cache=True, nogil=True, fastmath=False, inline="always")
+        def cis(x):
+            """(cos x, sin x) to ~1e-15 for |x| < 4e8 rad, branch-free so loops over it vectorise:
+            x - 2 pi n in three exact parts, then Taylor series at x / 4 and two angle doublings."""
+            n = np.floor(x * (1.0 / (2.0 * np.pi)) + 0.5)
+            r = ((x - n * two_pi_1) - n * two_pi_2) - n * two_pi_3  # [-pi, pi]
+            y = 0.25 * r
+            y2 = y * y
+            s = y * (1.0 - y2 / 6.0 * (1.0 - y2 / 20.0 * (1.0 - y2 / 42.0 * (1.0 - y2 / 72.0 * (
+                1.0 - y2 / 110.0 * (1.0 - y2 / 156.0 * (1.0 - y2 / 210.0 * (1.0 - y2 / 272.0))))))))
+            c = 1.0 - y2 / 2.0 * (1.0 - y2 / 12.0 * (1.0 - y2 / 30.0 * (1.0 - y2 / 56.0 * (
+                1.0 - y2 / 90.0 * (1.0 - y2 / 132.0 * (1.0 - y2 / 182.0 * (1.0 - y2 / 240.0)))))))
+            s, c = 2.0 * s * c, (c - s) * (c + s)
+            return (c - s) * (c + s), 2.0 * s * c
+
+        @njit(cache=True, nogil=True, fastmath=False)
+        def prepass(first_t, last_t, interior, amp, tx, rx, phase_a, phase_b, inv_c, theta_per_s,
+                    theta_out, strength_out):
+            """NUFFT points theta [p] (in [-pi, pi)) and strengths [p] of one antenna (tx, rx [3]).
+
+            strength = amp exp(j (phase_a tau - phase_b tau^2)), tau the exact delay; one contiguous
+            branch-free loop, so it runs on SIMD lanes (square roots, the phase reduction and series).
+            """
+            two_pi = 2.0 * np.pi
+            tx0, tx1, tx2, rx0, rx1, rx2 = tx[0], tx[1], tx[2], rx[0], rx[1], rx[2]
+            for p in range(interior.shape[0]):
+                dx, dy, dz = first_t[0, p] - tx0, first_t[1, p] - tx1, first_t[2, p] - tx2
+                ex, ey, ez = last_t[0, p] - rx0, last_t[1, p] - rx1, last_t[2, p] - rx2
+                tau = (np.sqrt(dx * dx + dy * dy + dz * dz) + np.sqrt(ex * ex + ey * ey + ez * ez)
+                       + interior[p]) * inv_c
+                th = theta_per_s * tau
+                theta_out[p] = th - two_pi * np.floor(th * (1.0 / two_pi) + 0.5)  # whole turns: exact
+                c, s = cis(tau * (phase_a - phase_b * tau))
+                ar, ai = amp[0, p], amp[1, p]
+                strength_out[2 * p] = ar * c - ai * s
+                strength_out[2 * p + 1] = ar * s + ai * c
+
+        _PREPASS = prepass
+    return _PREPASS
+
+
+_PREPASS = None
+
+
+def _fast(paths: PathSet, rig: Rig, tx, rx, out, eps: float, nthreads: int | None) -> None:
+    """Antennas split over threads when nthreads > 1 (each antenna's sum always in the same order, so
+    the result does not depend on the thread count); per antenna and path block the compiled pre-pass,
+    then one single-threaded finufft type-1 transform, summed over path blocks."""
+    import finufft
+
+    c = rig.chirp
+    n = c.num_samples
+    k0 = n // 2  # finufft modes -N/2 .. N/2-1 -> sample index: strengths carry exp(i k0 theta)
+    theta_per_s = 2.0 * np.pi * c.slope_hz_per_s / c.sample_rate_hz
+    phase_a = 2.0 * np.pi * c.start_freq_hz + k0 * theta_per_s
+    phase_b = np.pi * c.slope_hz_per_s
+    prepass = _prepass_kernel()
+    first_t = np.ascontiguousarray(paths.first_m.T)
+    last_t = np.ascontiguousarray(paths.last_m.T)
+    amp = np.ascontiguousarray(np.stack([paths.amplitude.real, paths.amplitude.imag]))
+    block = min(_PATH_BLOCK, len(paths))
+    workers = min(_threads(nthreads), len(tx))
+    parts = np.array_split(np.arange(len(tx)), workers)
+
+    def run(antennas: np.ndarray) -> None:
+        plan = finufft.Plan(1, (n,), n_trans=1, eps=eps, isign=1, dtype="complex128", modeord=0, nthreads=1,
+                            spread_sort=0)
+        theta = np.empty(block)
+        strength = np.empty(block, np.complex128)
+        for a in antennas:
+            for p0 in range(0, len(paths), block):
+                p1 = min(p0 + block, len(paths))
+                th, st = theta[:p1 - p0], strength[:p1 - p0]
+                prepass(first_t[:, p0:p1], last_t[:, p0:p1], paths.interior_m[p0:p1], amp[:, p0:p1], tx[a],
+                        rx[a], phase_a, phase_b, 1.0 / SPEED_OF_LIGHT_M_PER_S, theta_per_s, th, st.view(np.float64))
+                plan.setpts(th)
+                out[a] += plan.execute(st)
+
+    if workers == 1:
+        run(parts[0])
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(workers) as pool:
+            list(pool.map(run, parts))
+
+
+def _threads(nthreads: int | None) -> int:
+    if nthreads is not None:
+        return max(1, int(nthreads))
+    env = os.environ.get("OMP_NUM_THREADS", "")
+    return max(1, int(env)) if env.isdigit() else (os.cpu_count() or 1)
 
 
 # ---------------------------------------------------------------------------------------------

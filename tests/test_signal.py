@@ -129,3 +129,35 @@ def test_adc_quantisation_rounds_clips_and_inverts():
     np.testing.assert_array_equal(quantize_adc(big, rig), [[32767, -32768], [32767, 0]])
     rig12 = load_rig("iwr6843isk", overrides={"receiver": {"adc_bits": 12}})
     np.testing.assert_array_equal(quantize_adc(big, rig12), [[2047, -2048], [2047, 0]])
+
+
+def test_fast_on_a_jittered_sar_rig_is_exact_and_thread_count_independent():
+    """Per-stop jitter makes every antenna position distinct; long interior lengths (to 300 m) put
+    carrier phases near 1e6 rad and theta far beyond the max range, exercising the compiled
+    reduction. Threads split the antennas: the bytes must not depend on how many."""
+    rig = load_rig("3drimr-sar", overrides={"sar": {"jitter_std_m": 0.002, "jitter_seed": 5}})
+    rng = np.random.default_rng(5)
+    paths = _random_paths(rng, 500, interior_max_m=300.0, near=(0.8, 6.0))
+    sub = np.r_[0:rig.num_antennas:151, rig.num_antennas - 1]  # 12 antennas across the aperture
+    tx, rx = rig.tx_positions_m[sub], rig.rx_positions_m[sub]
+    assert len(np.unique(tx, axis=0)) == len(sub)
+    d = synthesize_if(paths, rig, method="direct", tx_m=tx, rx_m=rx, dtype=np.complex128)
+    f1 = synthesize_if(paths, rig, method="fast", tx_m=tx, rx_m=rx, dtype=np.complex128, nthreads=1)
+    f3 = synthesize_if(paths, rig, method="fast", tx_m=tx, rx_m=rx, dtype=np.complex128, nthreads=3)
+    assert _rel_err(f1, d) <= 1e-5
+    assert np.abs(f1 - d).max() <= 1e-5 * np.abs(d).max()
+    np.testing.assert_array_equal(f1, f3)
+    basic = synthesize_if(paths, rig, method="nufft-basic", tx_m=tx, rx_m=rx, dtype=np.complex128, nthreads=1)
+    assert _rel_err(basic, d) <= 1e-5
+
+
+def test_fast_sums_path_blocks(monkeypatch):
+    """More paths than one block: the NUFFTs of the blocks add up to the direct sum."""
+    from rimr.simulator import signal
+
+    monkeypatch.setattr(signal, "_PATH_BLOCK", 64)
+    rig = load_rig("iwr6843isk")
+    paths = _random_paths(np.random.default_rng(6), 200)
+    d = synthesize_if(paths, rig, method="direct", dtype=np.complex128)
+    f = synthesize_if(paths, rig, method="fast", dtype=np.complex128, nthreads=2)
+    assert _rel_err(f, d) <= 1e-5
