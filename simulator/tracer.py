@@ -23,6 +23,14 @@ Model (shooting and bouncing rays, power per ray tube, all vectorised over rays)
 Returns beyond the radar's unambiguous range are dropped (the IF anti-alias filter), and returns
 weaker than `power_floor_db` (re the per-sample noise power, per square degree of rays, so the cut
 does not depend on the ray density) are dropped to keep path sets small.
+
+Implementation: the fan is cut into chunks that the tracer's threads run through all bounces; per
+bounce the Embree backend casts float32 rays on the calling thread (embreex releases the GIL) and
+the per-hit model runs in the compiled kernels of `simulator/shading.py` (numba, GIL released);
+the returns are counted per chunk and written straight into the output arrays. Every ray is
+traced on its own and every stage keeps ray order, so the bytes do not depend on the threads or
+the chunks. `simulator/tracer_numpy.py` is the same model in numpy (the tests' reference, and
+the path taken without numba).
 """
 from __future__ import annotations
 
@@ -200,10 +208,10 @@ def _read_only(*arrays) -> list:
     return out
 
 
-def _trace_chunk(ctx: _Context, fan: tuple, lo: int, hi: int) -> list:
+def _trace_chunk(ctx: _Context, fan_arrays: tuple, lo: int, hi: int) -> list:
     """Rays lo:hi of the fan through all bounces with the compiled kernels; per bounce None or
     (number of returns, the first arguments of `shading.emit_returns`), which writes them later."""
-    dirs_s, omega, gain0, scale = fan
+    dirs_s, omega, gain0, _ = fan_arrays
     caster, scene, settings, tab, eye = ctx.caster, ctx.scene, ctx.settings, ctx.tab, ctx.eye
     fast = hasattr(caster, "intersect_prim")  # Embree: float32 rays in, primID out, on this thread
     out: list = [None] * settings.max_bounces
