@@ -1,12 +1,14 @@
 """Benchmark: fast IF synthesis (finufft, one type-1 NUFFT per antenna) vs the exact direct sum.
 
-Same random near-field multipath paths for both, side by side in one run; single thread for both
-(OMP_NUM_THREADS=1, finufft nthreads=1). The direct sum costs exactly the same per antenna (it loops
+The default fast method (compiled per-antenna pre-pass + finufft), the earlier one ("nufft-basic",
+numpy passes + finufft) and the direct sum on the same paths, side by side in one run: random
+near-field multipath (10k and 100k paths; 48 and 1536 antennas) and one traced car view; single
+thread each (OMP_NUM_THREADS=1, nthreads=1), CPU time, so other load on the machine matters less. The direct sum costs exactly the same per antenna (it loops
 over antennas), so where it would take minutes it runs on an evenly spaced subset of antennas and its
 time is scaled to all antennas; the error is measured on that subset. Also times the radar cube
 (numpy and torch) and, with --big, one 1e6-path x 1536-antenna synthesis with its peak memory.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_signal.py [--big | --big-only] [--quick]
+    OMP_NUM_THREADS=1 python benchmarks/bench_signal.py [--big | --big-only] [--quick] [--no-car] [--no-cube]
 """
 from __future__ import annotations
 
@@ -48,25 +50,66 @@ def _timed(fn, repeat: int = 1):
     return out, best
 
 
-def bench_if(cases, direct_antennas: int) -> None:
-    print("IF synthesis, fast (finufft) vs direct sum, 1 thread each")
-    print(f"{'paths':>8} {'antennas':>8} {'fast s':>9} {'direct s':>10} {'direct on':>9} {'speed-up':>9} "
-          f"{'rel L2 err':>11} {'max rel err':>11}")
-    for n_paths, rig_name in cases:
+def car_view_paths() -> tuple[PathSet, str]:
+    """The paths of one traced view of the first project car at default quality, built as
+    simulator/sample.py builds them (read-only use of the generator's pieces)."""
+    import dataclasses
+    from pathlib import Path
+
+    from rimr.simulator import meshio
+    from rimr.simulator.backends import get_backend
+    from rimr.simulator.generate_config import build_config, sample_seed
+    from rimr.simulator.scenarios import ScenarioConfig, build_scene
+    from rimr.simulator.tracer import TraceSettings, trace_paths
+
+    cars = Path(__file__).resolve().parents[1] / "assets" / "cars"
+    config = build_config([str(cars)], orientations=1, quality="default", test_fraction=0.0)
+    rig, scen, settings = config.rig, ScenarioConfig(**config.scenario), TraceSettings(**config.trace)
+    entry = config.meshes[0]
+    asset = meshio.load_mesh(entry.path, name=entry.name, **entry.hints)
+    scene, _ = build_scene(scen, asset, sample_seed(config.config_hash, 0), rig, orientation=0)
+    caster = get_backend("embree").build(scene)
+    pose = rig.views.poses()[0]
+    return trace_paths(scene, rig, pose, dataclasses.replace(settings, seed=0), backend=caster), entry.name
+
+
+def _cpu_timed(fn, repeat: int):
+    """(result, best CPU time of `repeat` runs [s]); CPU time does not grow when others share the cores."""
+    best = float("inf")
+    for _ in range(repeat):
+        t = time.process_time()
+        out = fn()
+        best = min(best, time.process_time() - t)
+    return out, best
+
+
+def bench_if(cases, direct_antennas: int, repeat: int) -> None:
+    print("IF synthesis: fast (compiled pre-pass + finufft) vs nufft-basic (numpy passes + finufft) vs direct "
+          f"sum, 1 thread each, best CPU time of {repeat}; ns = per path per antenna; errors vs the direct sum "
+          "on its antennas")
+    print(f"{'case':>22} {'paths':>7} {'ant':>5} {'fast s':>7} {'ns':>5} {'basic s':>7} {'ns':>5} {'speed-up':>8} "
+          f"{'direct s':>8} {'vs direct':>9} {'fast err':>9} {'basic err':>9}")
+    for label, paths, rig_name in cases:
         rig = load_rig(rig_name)
-        paths = random_paths(n_paths)
-        a = rig.num_antennas
-        fast, t_fast = _timed(lambda: synthesize_if(paths, rig, dtype=np.complex128, nthreads=1))
+        n_paths, a = len(paths), rig.num_antennas
+        synthesize_if(paths, rig, nthreads=1, tx_m=rig.tx_positions_m[:1], rx_m=rig.rx_positions_m[:1])  # compile
+        fast, t_fast = _cpu_timed(lambda: synthesize_if(paths, rig, dtype=np.complex128, nthreads=1), repeat)
+        basic, t_basic = _cpu_timed(lambda: synthesize_if(paths, rig, method="nufft-basic", dtype=np.complex128,
+                                                          nthreads=1), repeat)
         k = min(a, direct_antennas)
         sub = np.unique(np.linspace(0, a - 1, k).round().astype(int))
-        direct, t_sub = _timed(lambda: synthesize_if(paths, rig, method="direct", dtype=np.complex128,
-                                                     tx_m=rig.tx_positions_m[sub], rx_m=rig.rx_positions_m[sub]))
+        direct, t_sub = _cpu_timed(lambda: synthesize_if(paths, rig, method="direct", dtype=np.complex128,
+                                                         tx_m=rig.tx_positions_m[sub],
+                                                         rx_m=rig.rx_positions_m[sub]), 1)
         t_direct = t_sub * a / len(sub)
-        f = fast[sub]
-        rel = np.linalg.norm(f - direct) / np.linalg.norm(direct)
-        mx = np.abs(f - direct).max() / np.abs(direct).max()
-        print(f"{n_paths:>8} {a:>8} {t_fast:>9.3f} {t_direct:>10.2f} {len(sub):>6} ant {t_direct / t_fast:>8.1f}x "
-              f"{rel:>11.2e} {mx:>11.2e}", flush=True)
+
+        def err(x):
+            return np.linalg.norm(x[sub] - direct) / np.linalg.norm(direct)
+
+        ns = 1e9 / (n_paths * a)
+        print(f"{label:>22} {n_paths:>7} {a:>5} {t_fast:>7.3f} {t_fast * ns:>5.1f} {t_basic:>7.3f} "
+              f"{t_basic * ns:>5.1f} {t_basic / t_fast:>7.2f}x {t_direct:>8.2f} {t_direct / t_fast:>8.0f}x "
+              f"{err(fast):>9.1e} {err(basic):>9.1e}", flush=True)
 
 
 def bench_cube() -> None:
@@ -108,17 +151,23 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="10k paths only")
     ap.add_argument("--big-only", action="store_true",
                     help="only the 1e6 x 1536 run, in a fresh process (its peak memory is its own)")
+    ap.add_argument("--no-car", action="store_true", help="skip the traced car view")
+    ap.add_argument("--no-cube", action="store_true", help="skip the radar cube timings")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each fast method (best one counts)")
     ap.add_argument("--direct-antennas", type=int, default=8,
                     help="antennas the direct sum runs on (its time is scaled to all)")
     args = ap.parse_args()
     if args.big_only:
         bench_big()
         return
-    cases = [(10_000, "3drimr-2snap"), (10_000, "3drimr-sar")]
-    if not args.quick:
-        cases += [(100_000, "3drimr-2snap"), (100_000, "3drimr-sar")]
-    bench_if(cases, args.direct_antennas)
-    bench_cube()
+    sizes = [10_000] if args.quick else [10_000, 100_000]
+    cases = [("random near-field", random_paths(n), rig) for n in sizes for rig in ("3drimr-2snap", "3drimr-sar")]
+    if not args.no_car:
+        car, name = car_view_paths()
+        cases.append((f"car view ({name})", car, "3drimr-2snap"))
+    bench_if(cases, args.direct_antennas, args.repeat)
+    if not args.no_cube:
+        bench_cube()
     if args.big:
         bench_big()
 
