@@ -321,8 +321,9 @@ def emit_returns(blocked, gain, primary, c_p, c_ps, c_pd, c_len, c_ray, c_tri, f
         lo = local_triangle[tri]
         obj[k] = ob
         local[k] = lo
-        cph, sph = cos_sin_turns(speckle_hash(seed, ob, lo, np.int64(math.floor(p0 * cell_inv)),
-                                              np.int64(math.floor(p1 * cell_inv)), np.int64(math.floor(p2 * cell_inv))))
+        cph, sph = cos_sin_turns(speckle_hash(seed, ob, lo, np.int64(math.floor(p0 * cell_inv + 0.5)),
+                                              np.int64(math.floor(p1 * cell_inv + 0.5)),
+                                              np.int64(math.floor(p2 * cell_inv + 0.5))))
         a_d = math.sqrt(pd_)
         amp[k] = complex(math.sqrt(ps_) + a_d * cph, a_d * sph)
         k += 1

@@ -120,7 +120,9 @@ def trace_block(ctx, dirs_s: np.ndarray, omega: np.ndarray, weight: np.ndarray,
                 gtri = tri[idx]
                 obj = soup.object_id[gtri]
                 local = soup.local_triangle[gtri]
-                cell = np.floor(p[idx] * (1.0 / settings.speckle_cell_m))
+                # cells centred on multiples of the cell size, so a surface on such a plane (the ground at z = 0)
+                # is not split between cells by the last bit of its coordinates
+                cell = np.floor(p[idx] * (1.0 / settings.speckle_cell_m) + 0.5)
                 phase = speckle_phase(scene.speckle_seed, obj, local, cell)
                 amp = np.empty(len(idx), np.complex128)
                 a_d = np.sqrt(pd_)

@@ -163,7 +163,7 @@ def test_same_inputs_same_bytes_and_speckle_is_shared_between_views():
     phases = []
     for pose in (POSE, other):
         paths = trace_paths(scene, RIG, pose, diffuse)
-        cell = np.floor(transform_points(pose, paths.last_m) / diffuse.speckle_cell_m).astype(int)
+        cell = np.floor(transform_points(pose, paths.last_m) / diffuse.speckle_cell_m + 0.5).astype(int)
         phases.append({(t, *c): ph for t, c, ph in zip(paths.triangle_id, cell, np.angle(paths.amplitude))})
     shared = set(phases[0]) & set(phases[1])
     assert len(shared) > 20
@@ -268,3 +268,23 @@ def test_scenario_from_a_toml_file(tmp_path):
     path.write_text("base = \n")
     with pytest.raises(RimrError, match="not valid TOML"):
         load_scenario(path)
+
+
+def test_ground_speckle_is_shared_between_views():
+    """The ground lies on z = 0; speckle cells are centred on multiples of the cell size, so a ground
+    point's cell does not hang on the last bit of its z and two radars see the same phase."""
+    scene = Scene((make_ground(1000, "asphalt", (12, 12)),), speckle_seed=3)
+    diffuse = TraceSettings(angular_step_deg=0.2, az_fov_deg=(-20, 20), el_fov_deg=(-40, -5),
+                            power_floor_db=None, diffuse_fraction=1.0, max_bounces=1)
+    poses = [look_at([3.0, 0.0, 1.25], [0.0, 0.0, 0.0]), look_at([0.0, 3.0, 1.25], [0.0, 0.0, 0.0])]
+    phases = []
+    for pose in poses:
+        paths = trace_paths(scene, RIG, pose, diffuse)
+        world = transform_points(pose, paths.last_m)
+        assert np.max(np.abs(world[:, 2])) < 1e-6  # ground returns only
+        cell = np.floor(world / diffuse.speckle_cell_m + 0.5).astype(int)
+        phases.append({(t, *c): ph for t, c, ph in zip(paths.triangle_id, cell, np.angle(paths.amplitude))})
+    shared = set(phases[0]) & set(phases[1])
+    assert len(shared) > 20
+    diff = np.array([np.angle(np.exp(1j * (phases[0][k] - phases[1][k]))) for k in shared])
+    assert np.max(np.abs(diff)) < 1e-9
