@@ -74,8 +74,8 @@ class MitsubaCaster:
 
     def __init__(self, scene: Scene) -> None:
         self.variant = select_variant()
-        mi, _ = _import()
-        self._mi = mi
+        mi, dr = _import()
+        self._mi, self._dr = mi, dr
         self.scene = scene
         tri = scene.soup.triangles.astype(np.float32)  # T 3 3
         mesh = mi.Mesh("rimr", vertex_count=3 * len(tri), face_count=len(tri),
@@ -100,9 +100,11 @@ class MitsubaCaster:
         if len(origins) == 0:
             return RayHits.from_triangles(self.scene, np.zeros(0), np.zeros(0, np.int64))
         pi = self._scene.ray_intersect_preliminary(self._rays(origins, directions, tmax))
-        valid = np.array(pi.is_valid(), bool)
-        t = np.array(pi.t, np.float64)
-        prim = np.where(valid, np.array(pi.prim_index, np.int64), -1)
+        is_valid, t_hit, prim_index = pi.is_valid(), pi.t, pi.prim_index
+        self._dr.eval(is_valid, t_hit, prim_index)  # one kernel launch for all three, not three
+        valid = np.array(is_valid, bool)
+        t = np.array(t_hit, np.float64)
+        prim = np.where(valid, np.array(prim_index, np.int64), -1)
         return RayHits.from_triangles(self.scene, t, prim)
 
     def occluded(self, origins, directions, tmax) -> np.ndarray:
