@@ -1,10 +1,10 @@
 """Stage-1 training step: the whole trainer step (data loading included) against the bare networks.
 
 For each preset (cpu, paper) in its own process (so peak memory is that preset's alone):
-- "trainer": `Trainer.fit` over N steps reading a dataset folder through `Stage1Dataset` (cubes made
-  from the IF samples in the DataLoader workers, as in a real run), seconds per step;
+- "trainer": the next batch from the trainer's DataLoader (`Stage1Dataset`: cubes made from the IF
+  samples in the workers, as in a real run) plus `Trainer.train_step`, seconds per step;
 - "bare": the same networks, losses and Adam steps written out by hand on one batch already in
-  memory, seconds per step;
+  memory, seconds per step; the two alternate, so a changing load on a shared machine hits both;
 and the ratio trainer / bare (target <= 1.2: the loader and the loop must not be the bottleneck),
 plus the process's peak resident memory.
 
@@ -50,7 +50,7 @@ def make_dataset(root: Path, n_samples: int = 16, n_views: int = 4) -> None:
                    config_hash="bench", split=["train"] * n_samples)
 
 
-def bare_step_seconds(trainer, batch, steps: int) -> float:
+def bare_step(trainer, cube, real) -> None:
     """The networks' forward + backward + Adam steps on one in-memory batch, no trainer, no loader."""
     import torch
     import torch.nn.functional as F
@@ -58,34 +58,29 @@ def bare_step_seconds(trainer, batch, steps: int) -> float:
     task, G, D = trainer.task, trainer.bare["G"], trainer.bare["D"]
     optG, optD = trainer.optimizers["G"], trainer.optimizers["D"]
     cfg = task.cfg
-    cube = task.prepare_cube(batch["cube"])
-    real = (F.interpolate(batch["depth"][:, None], size=task.out_size, mode="nearest-exact")
-            / cfg.max_depth_m).clamp(0, 1)
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        fake = G(cube)
-        optD.zero_grad(set_to_none=True)
-        n = real.shape[0]
-        p = D(cube, torch.cat([real, fake.detach()]))
-        pr, pf = p[:n], p[n:]
-        (0.5 * (F.mse_loss(pr, torch.ones_like(pr)) + F.mse_loss(pf, torch.zeros_like(pf)))).backward()
-        optD.step()
-        D.requires_grad_(False)
-        optG.zero_grad(set_to_none=True)
-        p = D(cube, torch.cat([real, fake]))[n:]
-        loss = cfg.gan_weight * F.mse_loss(p, torch.ones_like(p)) + cfg.l1_weight * F.l1_loss(fake, real)
-        if task.perceptual.net is not None:
-            loss = loss + cfg.perceptual_weight * task.perceptual(fake, real)
-        loss.backward()
-        optG.step()
-        D.requires_grad_(True)
-        times.append(time.perf_counter() - t0)
-    return sorted(times)[len(times) // 2]
+    fake = G(cube)
+    optD.zero_grad(set_to_none=True)
+    n = real.shape[0]
+    p = D(cube, torch.cat([real, fake.detach()]))
+    pr, pf = p[:n], p[n:]
+    (0.5 * (F.mse_loss(pr, torch.ones_like(pr)) + F.mse_loss(pf, torch.zeros_like(pf)))).backward()
+    optD.step()
+    D.requires_grad_(False)
+    optG.zero_grad(set_to_none=True)
+    p = D(cube, torch.cat([real, fake]))[n:]
+    loss = cfg.gan_weight * F.mse_loss(p, torch.ones_like(p)) + cfg.l1_weight * F.l1_loss(fake, real)
+    if task.perceptual.net is not None:
+        loss = loss + cfg.perceptual_weight * task.perceptual(fake, real)
+    loss.backward()
+    optG.step()
+    D.requires_grad_(True)
 
 
 def run_one(preset: str, data: Path, steps: int, workers: int) -> dict:
+    """Trainer steps (next batch from the loader + train_step) and bare steps, alternating, so that
+    a changing load on a shared machine hits both alike; medians."""
     import torch
+    import torch.nn.functional as F
 
     from rimr.cli.stage1 import data_info_of
     from rimr.dataset.stage1 import Stage1Dataset
@@ -98,20 +93,31 @@ def run_one(preset: str, data: Path, steps: int, workers: int) -> dict:
     ds = Stage1Dataset(data, split="train")
     with tempfile.TemporaryDirectory() as run:
         tr = Trainer(cfg, ds, run, build_task, data_info=data_info_of(ds, data, "train"))
-        warm = 1 if preset == "paper" else 2
-        tr.fit(max_steps=warm)  # first steps allocate and warm up
-        t0 = time.perf_counter()
-        tr.fit(max_steps=warm + steps)
-        trainer_s = (time.perf_counter() - t0) / steps
-        batch = next(iter(tr._loader(0, 0)))
-        bare_s = bare_step_seconds(tr, batch, steps)
-        t0 = time.perf_counter()
-        for _ in tr._loader(1, 0):
-            pass
-        load_s = (time.perf_counter() - t0) / tr.steps_per_epoch
+        batches = iter(tr._loader(0, 0))
+        first = next(batches)
+        tr.train_step(first)  # warm-up: allocations, worker start
+        task = tr.task
+        cube = task.prepare_cube(first["cube"])
+        real = (F.interpolate(first["depth"][:, None], size=task.out_size, mode="nearest-exact")
+                / task.cfg.max_depth_m).clamp(0, 1)
+        bare_step(tr, cube, real)
+        t_trainer, t_bare, t_load = [], [], []
+        for _ in range(min(steps, tr.steps_per_epoch - 2)):
+            t0 = time.perf_counter()
+            batch = next(batches)
+            t1 = time.perf_counter()
+            tr.train_step(batch)
+            t2 = time.perf_counter()
+            bare_step(tr, cube, real)
+            t3 = time.perf_counter()
+            t_trainer.append(t2 - t0)
+            t_load.append(t1 - t0)
+            t_bare.append(t3 - t2)
+    med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
     return {"preset": preset, "batch": cfg.optim.batch_size, "threads": torch.get_num_threads(), "workers": workers,
-            "trainer_s_per_step": trainer_s, "bare_s_per_step": bare_s, "ratio": trainer_s / bare_s,
-            "loader_only_s_per_batch": load_s, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "trainer_s_per_step": med(t_trainer), "bare_s_per_step": med(t_bare),
+            "ratio": med([a / b for a, b in zip(t_trainer, t_bare)]), "loader_wait_s": med(t_load),
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
 def main() -> None:
@@ -139,11 +145,11 @@ def main() -> None:
                                   str(args.steps), "--threads", str(args.threads), "--workers", str(args.workers)],
                                  check=True, capture_output=True, text=True, env=env)
             rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print("| preset | batch | threads | loader workers | trainer step (s) | bare step (s) | ratio | loader alone (s/batch) | peak RSS (MiB) |")
+    print("| preset | batch | threads | loader workers | trainer step (s) | bare step (s) | ratio (median of pairs) | waiting for data (s) | peak RSS (MiB) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['preset']} | {r['batch']} | {r['threads']} | {r['workers']} | {r['trainer_s_per_step']:.3f} | "
-              f"{r['bare_s_per_step']:.3f} | {r['ratio']:.2f} | {r['loader_only_s_per_batch']:.3f} | "
+              f"{r['bare_s_per_step']:.3f} | {r['ratio']:.2f} | {r['loader_wait_s']:.3f} | "
               f"{r['peak_rss_mib']:.0f} |")
 
 
