@@ -224,7 +224,7 @@ def preset_names() -> list[str]:
 
 def _read(name_or_path: str | Path, stage: str | None) -> tuple[dict, str]:
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
+    if path.suffix == ".toml" or path.is_file():  # a folder named like a preset is not a config file
         if not path.is_file():
             raise ConfigError(f"{path}: config file not found")
         text, source = path.read_text(), str(path)
