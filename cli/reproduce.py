@@ -160,11 +160,14 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
 
     t1 = train_args("stage1", data, stage1, [])
     steps.run("train-stage1", t1, ["generate"], [stage1 / "checkpoint.pt"], trainer(t1, stage1))
+    stage1_opts = []
+    if "stage1_flying_pixel_jump_m" in plan:
+        stage1_opts = ["--flying-pixel-jump-m", str(plan["stage1_flying_pixel_jump_m"])]
     p1 = ["predict", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--out", str(pred1),
-          "--device", device]
+          "--device", device, *stage1_opts]
     steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _invoke(rimr_cli, p1))
     e1 = ["evaluate", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--split", "test",
-          "--out", str(out / "eval1"), "--device", device]
+          "--out", str(out / "eval1"), "--device", device, *stage1_opts]
     if plan.get("eval_max_views"):
         e1 += ["--max-items", str(plan["eval_max_views"])]
     steps.run("evaluate-stage1", e1, ["train-stage1"], [out / "eval1" / "metrics.json"], lambda r: _invoke(rimr_cli, e1))

@@ -59,16 +59,18 @@ def _device(name: str):
     return torch.device(name)
 
 
-def _load_generator(checkpoint: Path, device, min_depth_m: float | None = None):
+def _load_generator(checkpoint: Path, device, min_depth_m: float | None = None,
+                    flying_pixel_jump_m: float | None = None):
     from rimr.models.stage1 import load_generator
     from rimr.models.trainer import load_checkpoint
     ckpt = load_checkpoint(checkpoint)
     if ckpt.get("stage") != "stage1":
         raise RimrError(f"{checkpoint}: is a {ckpt.get('stage')!r} checkpoint, not stage1")
     try:
-        if min_depth_m is not None:
-            ckpt = dict(ckpt, config=dict(ckpt["config"], task=dict(ckpt["config"]["task"],
-                                                                     foreground_min_m=min_depth_m)))
+        task_overrides = {k: v for k, v in (("foreground_min_m", min_depth_m),
+                                             ("flying_pixel_jump_m", flying_pixel_jump_m)) if v is not None}
+        if task_overrides:
+            ckpt = dict(ckpt, config=dict(ckpt["config"], task=dict(ckpt["config"]["task"], **task_overrides)))
         task, G = load_generator(ckpt)
     except (RuntimeError, KeyError, ValueError) as exc:
         raise RimrError(f"{checkpoint}: cannot rebuild G_r2i ({str(exc).splitlines()[0]})") from None
@@ -143,8 +145,11 @@ def _predict_batch(task, G, batch, device, size):
 @click.option("--workers", type=int, default=1, show_default=True, help="DataLoader worker processes.")
 @click.option("--min-depth-m", type=float, default=None,
               help="Predicted depth below this is no surface [default: task.foreground_min_m of the checkpoint].")
+@click.option("--flying-pixel-jump-m", type=float, default=None,
+              help="Drop predicted silhouette pixels this far in front of a neighbour (0 = off) "
+                   "[default: task.flying_pixel_jump_m of the checkpoint].")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-def predict_command(checkpoint, data, out, batch_size, workers, min_depth_m, device) -> None:
+def predict_command(checkpoint, data, out, batch_size, workers, min_depth_m, flying_pixel_jump_m, device) -> None:
     """Write predicted depth for every sample and view as a dataset in the shard format.
 
     The folder mirrors DIR's shards and split, with `camera/depth` replaced by predictions at the
@@ -159,7 +164,7 @@ def predict_command(checkpoint, data, out, batch_size, workers, min_depth_m, dev
     if (out / "manifest.json").exists():
         raise RimrError(f"{out}: already holds a dataset (manifest.json); choose another --out")
     dev = _device(device)
-    task, G, ckpt = _load_generator(checkpoint, dev, min_depth_m)
+    task, G, ckpt = _load_generator(checkpoint, dev, min_depth_m, flying_pixel_jump_m)
     ds = _dataset(data, None)
     _check_rig(ds, ckpt, checkpoint, data)
     manifest = read_manifest(data)
@@ -261,10 +266,14 @@ def convention_text(tolerance: float, fg_min: float) -> str:
 @click.option("--max-items", type=int, default=None, help="Score only the first N views.")
 @click.option("--min-depth-m", type=float, default=None,
               help="Predicted depth below this is no surface [default: task.foreground_min_m of the checkpoint].")
+@click.option("--flying-pixel-jump-m", type=float, default=None,
+              help="Drop predicted silhouette pixels this far in front of a neighbour (0 = off) "
+                   "[default: task.flying_pixel_jump_m of the checkpoint].")
 @click.option("--batch-size", type=int, default=8, show_default=True)
 @click.option("--workers", type=int, default=1, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-def evaluate_command(checkpoint, data, split, out, classical_method, tolerance, max_items, min_depth_m, batch_size,
+def evaluate_command(checkpoint, data, split, out, classical_method, tolerance, max_items, min_depth_m,
+                     flying_pixel_jump_m, batch_size,
                      workers, device) -> None:
     """HawkEye's metrics for the model and the classical CFAR baseline, beside the paper's rows."""
     from torch.utils.data import Subset
@@ -275,7 +284,7 @@ def evaluate_command(checkpoint, data, split, out, classical_method, tolerance, 
     if not (tolerance > 0):
         raise click.BadParameter(f"--tolerance must be > 0, got {tolerance}")
     dev = _device(device)
-    task, G, ckpt = _load_generator(checkpoint, dev, min_depth_m)
+    task, G, ckpt = _load_generator(checkpoint, dev, min_depth_m, flying_pixel_jump_m)
     ds = _dataset(data, split)
     _check_rig(ds, ckpt, checkpoint, data)
     rig, size = ds.rig, (ds.rig.camera.height, ds.rig.camera.width)

@@ -43,9 +43,11 @@ def _floats(text: str, what: str) -> tuple[float, ...]:
     return vals
 
 
-def _open_data(data: Path, split: str | None, n_points: int, sampling: str, seed: int, gt_points: int | None):
+def _open_data(data: Path, split: str | None, n_points: int, sampling: str, seed: int, gt_points: int | None,
+               center: str = "coarse"):
     from rimr.dataset.stage2 import Stage2Dataset
-    ds = Stage2Dataset(data, split=split, n_points=n_points, sampling=sampling, seed=seed, gt_points=gt_points)
+    ds = Stage2Dataset(data, split=split, n_points=n_points, sampling=sampling, seed=seed, gt_points=gt_points,
+                       center=center)
     if len(ds) == 0:
         raise RimrError(f"{data}: no samples in split {split!r}")
     return ds
@@ -89,7 +91,7 @@ def train_command(variant, data, out, config_name, overrides, resume, max_steps,
         config = load_config(config_name, list(overrides) + [f"task.variant={variant}"], stage="stage2")
     t = config.task
     ds = _open_data(data, None if split == "all" else split, t.n_points, sampling, config.train.seed,
-                    t.gt_points or None)
+                    t.gt_points or None, t.center)
     info = {"data": str(data), "split": split, "sampling": sampling, "samples": len(ds)}
     trainer = Trainer(config, ds, out, make_task, data_info=info, rig_json=ds.data.attrs.get("rig"),
                       on_log=_progress)
@@ -149,7 +151,8 @@ def predict_command(checkpoint, data, out, split, batch_size, with_input, figure
 
     dev = _device(device)
     G, config, _ = _load(checkpoint, dev)
-    ds = _open_data(data, None if split == "all" else split, config.task.n_points, "fps", 0, None)
+    ds = _open_data(data, None if split == "all" else split, config.task.n_points, "fps", 0, None,
+                    config.task.center)
     out.mkdir(parents=True, exist_ok=True)
     written = drawn = 0
     for batch in _batches(ds, batch_size):
@@ -190,7 +193,7 @@ def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxe
         name = config.task.variant
         if name in results:
             name = f"{name} ({ckpt_path.parent.name})"
-        ds = _open_data(data, split, config.task.n_points, "fps", 0, None)
+        ds = _open_data(data, split, config.task.n_points, "fps", 0, None, config.task.center)
         scores, inputs = [], []
         for batch in _batches(ds, batch_size):
             pred = predict_clouds(G, batch["coarse"].to(dev)).cpu()

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import ConfigError, register_task_config
+from .depth_filter import drop_flying_pixels
 from .perceptual import BACKBONES, CONV_NAMES, DEFAULT_LAYERS, PerceptualLoss
 
 
@@ -50,6 +51,10 @@ class Stage1Config:
     output_size: tuple[int, int] = (0, 0)  #: (H, W) of the predicted depth; (0, 0) = the data's camera
     max_depth_m: float = 10.0  #: depth normalisation: d / max_depth_m in [0, 1]
     foreground_min_m: float = 1.0  #: predicted depth below this is "no surface" (prediction, metrics)
+    #: our option: drop predicted silhouette pixels that lie more than this in front of a neighbour
+    #: (flying pixels, see models/depth_filter.py); 0 = off, as in the paper
+    flying_pixel_jump_m: float = 0.0
+    flying_pixel_iterations: int = 4
     gan_weight: float = 1.0
     l1_weight: float = 1000.0
     perceptual_weight: float = 20.0
@@ -307,7 +312,8 @@ class Stage1Task:
     def predict(self, G: nn.Module, cube: torch.Tensor) -> torch.Tensor:
         """[B, Az, El, R] dataset cubes -> [B, H, W] metric depth at the model's output size, 0 = none."""
         d = G(self.prepare_cube(cube)).float()[:, 0] * self.cfg.max_depth_m
-        return torch.where(d >= self.cfg.foreground_min_m, d, torch.zeros_like(d))
+        d = torch.where(d >= self.cfg.foreground_min_m, d, torch.zeros_like(d))
+        return drop_flying_pixels(d, self.cfg.flying_pixel_jump_m, self.cfg.flying_pixel_iterations)
 
     def snapshot(self, rows: int = 4) -> np.ndarray:
         """RGB grid, one row per item: cube max over range | prediction | ground truth."""

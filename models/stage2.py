@@ -36,6 +36,10 @@ class Stage2Config:
     m_points: int = 1024
     #: ground-truth points per training item (random subset of the sample's GT cloud; 0 = all)
     gt_points: int = 2048
+    #: where clouds are centred: "coarse" (the mean of the coarse input: no ground truth enters the
+    #: input, as at inference on real captures) or "box" (the true object box centre, which leaks the
+    #: object's position into the input); metrics do not depend on it (the same shift for all clouds)
+    center: str = "coarse"
     #: first shared MLP (ends in the point-feature width)
     mlp1: tuple[int, ...] = (128, 256)
     #: second shared MLP on [point feature, global feature] (ends in the global-feature width)
@@ -87,6 +91,8 @@ class Stage2Config:
         for name in ("gan_weight", "chamfer_weight", "iou_weight", "coarse_chamfer_weight"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"task.{name} must be >= 0, got {getattr(self, name)}")
+        if self.center not in ("coarse", "box"):
+            raise ConfigError(f"task.center must be 'coarse' or 'box', got {self.center!r}")
         if self.gt_points < 0:
             raise ConfigError(f"task.gt_points must be >= 0 (0 = all), got {self.gt_points}")
         if not self.iou_sharpness >= 1:
