@@ -51,3 +51,7 @@ cli.add_command(reconstruct_command)
 
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr", argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -47,3 +47,7 @@ cli.add_command(assets_group)
 
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr-sim", argv)
+
+
+if __name__ == "__main__":
+    main()
