@@ -15,6 +15,8 @@ import numpy as np
 
 from rimr.simulator.errors import RimrError
 
+from .training import choose_device
+
 
 def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample: int, device: str = "auto",
                        seed: int = 0) -> dict[str, np.ndarray]:
@@ -29,8 +31,7 @@ def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample:
     from rimr.models.stage2_task import generator_from_checkpoint, predict_clouds
     from rimr.models.trainer import load_checkpoint
 
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if device == "auto" else device))
+    dev = choose_device(device)
     ds = open_dataset(data)
     if not 0 <= sample < len(ds):
         raise RimrError(f"{data}: sample {sample} out of range (0..{len(ds) - 1})")

@@ -10,6 +10,8 @@ import click
 
 from rimr.simulator.errors import RimrError
 
+from .training import choose_device, progress, resume_and_fit
+
 #: the paper's Table I (medians on its own data; HawkEye's row is the mean of its three settings)
 PAPER_TABLE_I = {
     "3DRIMR cars (paper)": [0.16, 0.84, 0.37, 0.10, 4.8, 1.9, 15.4],
@@ -19,19 +21,6 @@ PAPER_TABLE_I = {
 COLUMNS = [("ranging_error_m", "ranging", "m"), ("length_error_m", "length", "m"), ("width_error_m", "width", "m"),
            ("height_error_m", "height", "m"), ("orientation_error_deg", "orientation", "deg"),
            ("fictitious_pct", "% fictitious", "%"), ("missed_pct", "% missed", "%")]
-
-
-def _progress(record: dict) -> None:
-    losses = " ".join(f"{k}={v:.4g}" for k, v in record.items() if k.startswith(("G_", "D_")))
-    click.echo(f"rimr: step {record['step']} epoch {record['epoch']} lr {record['lr']:.2e} {losses} "
-               f"{record['it_per_s']:.2f} it/s ETA {_hms(record['eta_s'])}", err=True)
-
-
-def _hms(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    s = int(round(seconds))
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def _dataset(data: Path, split: str | None):
@@ -48,15 +37,6 @@ def data_info_of(ds, data: Path, split: str | None) -> dict:
     return {"cube_shape": [rig.cube.azimuth_bins, rig.cube.elevation_bins, rig.cube.range_bins],
             "image_size": [rig.camera.height, rig.camera.width], "data": str(data), "split": split,
             "items": len(ds)}
-
-
-def _device(name: str):
-    import torch
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise RimrError("--device cuda but no CUDA device is available")
-    return torch.device(name)
 
 
 def _load_generator(checkpoint: Path, device, min_depth_m: float | None = None,
@@ -112,18 +92,8 @@ def train_command(data, out, config_name, overrides, resume, max_steps, split) -
         config = load_config(config_name, list(overrides), stage="stage1")
     ds = _dataset(data, split)
     trainer = Trainer(config, ds, out, build_task, data_info=data_info_of(ds, data, split),
-                      rig_json=ds.data.attrs.get("rig"), on_log=_progress)
-    if resume:
-        if ckpt_path.is_file():
-            trainer.resume()
-        else:
-            click.echo(f"rimr: {ckpt_path} not found, starting afresh", err=True)
-    click.echo(f"rimr: training stage1 ({config.source}) on {len(ds)} views, {trainer.steps_per_epoch} "
-               f"steps/epoch, {trainer.total_steps} steps in all, device {trainer.device}", err=True)
-    t0 = time.perf_counter()
-    last = trainer.fit(max_steps)
-    click.echo(f"rimr: done at step {trainer.step} in {time.perf_counter() - t0:.1f} s; "
-               f"G_total {last.get('G_total', float('nan')):.4g}; checkpoint {ckpt_path}")
+                      rig_json=ds.data.attrs.get("rig"), on_log=progress)
+    resume_and_fit(trainer, resume, ckpt_path, f"stage1 ({config.source}) on {len(ds)} views", max_steps)
 
 
 def _loader(ds, batch_size: int, workers: int):
@@ -163,7 +133,7 @@ def predict_command(checkpoint, data, out, batch_size, workers, min_depth_m, fly
 
     if (out / "manifest.json").exists():
         raise RimrError(f"{out}: already holds a dataset (manifest.json); choose another --out")
-    dev = _device(device)
+    dev = choose_device(device)
     task, G, ckpt = _load_generator(checkpoint, dev, min_depth_m, flying_pixel_jump_m)
     ds = _dataset(data, None)
     _check_rig(ds, ckpt, checkpoint, data)
@@ -283,7 +253,7 @@ def evaluate_command(checkpoint, data, split, out, classical_method, tolerance, 
 
     if not (tolerance > 0):
         raise click.BadParameter(f"--tolerance must be > 0, got {tolerance}")
-    dev = _device(device)
+    dev = choose_device(device)
     task, G, ckpt = _load_generator(checkpoint, dev, min_depth_m, flying_pixel_jump_m)
     ds = _dataset(data, split)
     _check_rig(ds, ckpt, checkpoint, data)

@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import click
 
 from rimr.simulator.errors import RimrError
+
+from .training import choose_device, progress, resume_and_fit
 
 #: the paper's Table II (its own data; voxel size and F-score threshold are not stated there)
 PAPER_TABLE_II = {
@@ -53,12 +54,6 @@ def _open_data(data: Path, split: str | None, n_points: int, sampling: str, seed
     return ds
 
 
-def _progress(record: dict) -> None:
-    losses = " ".join(f"{k}={v:.4g}" for k, v in record.items() if k.startswith(("G_", "D_")))
-    click.echo(f"rimr: step {record['step']} epoch {record['epoch']} lr {record['lr']:.2e} {losses} "
-               f"{record['it_per_s']:.2f} it/s ETA {record['eta_s']:.0f} s", err=True)
-
-
 @click.command("stage2")
 @click.option("--variant", default="3drimr", show_default=True,
               help="Method: 3drimr (paper), dpn (no D), cln (no IoU), fold (ours: no D, folding decoder).")
@@ -94,18 +89,9 @@ def train_command(variant, data, out, config_name, overrides, resume, max_steps,
                     t.gt_points or None, t.center)
     info = {"data": str(data), "split": split, "sampling": sampling, "samples": len(ds)}
     trainer = Trainer(config, ds, out, make_task, data_info=info, rig_json=ds.data.attrs.get("rig"),
-                      on_log=_progress)
-    if resume:
-        if (out / "checkpoint.pt").is_file():
-            trainer.resume()
-        else:
-            click.echo(f"rimr: {out}/checkpoint.pt not found, starting afresh", err=True)
-    click.echo(f"rimr: training stage2 variant {variant} on {len(ds)} samples, {trainer.steps_per_epoch} "
-               f"steps/epoch, {trainer.total_steps} steps in all, device {trainer.device}", err=True)
-    t0 = time.perf_counter()
-    last = trainer.fit(max_steps)
-    click.echo(f"rimr: done at step {trainer.step} in {time.perf_counter() - t0:.1f} s; "
-               f"G_total {last.get('G_total', float('nan')):.4g}; checkpoint {out / 'checkpoint.pt'}")
+                      on_log=progress)
+    resume_and_fit(trainer, resume, out / "checkpoint.pt", f"stage2 variant {variant} on {len(ds)} samples",
+                   max_steps)
 
 
 def _batches(ds, batch_size: int):
@@ -124,15 +110,6 @@ def _load(checkpoint: Path, device):
         raise RimrError(f"{checkpoint}: {exc}") from None
 
 
-def _device(name: str):
-    import torch
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise RimrError("--device cuda but no CUDA device is available")
-    return torch.device(name)
-
-
 @click.command("stage2")
 @click.option("--checkpoint", required=True, type=click.Path(path_type=Path), help="Stage-2 checkpoint.pt.")
 @click.option("--data", required=True, type=click.Path(path_type=Path), help="Dataset or Stage-1 prediction folder.")
@@ -149,7 +126,7 @@ def predict_command(checkpoint, data, out, split, batch_size, with_input, figure
     from rimr.models.pointcloud_io import write_ply
     from rimr.models.stage2_task import predict_clouds
 
-    dev = _device(device)
+    dev = choose_device(device)
     G, config, _ = _load(checkpoint, dev)
     ds = _open_data(data, None if split == "all" else split, config.task.n_points, "fps", 0, None,
                     config.task.center)
@@ -186,7 +163,7 @@ def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxe
     from rimr.models.cloud_metrics import score_cloud, summarize
     from rimr.models.stage2_task import predict_clouds
 
-    dev = _device(device)
+    dev = choose_device(device)
     results, coarse_scores, order = {}, None, []
     for ckpt_path in checkpoints:
         G, config, step = _load(ckpt_path, dev)

@@ -33,7 +33,6 @@ import shutil
 import tempfile
 import tomllib
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 

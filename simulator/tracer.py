@@ -212,7 +212,7 @@ def _trace_chunk(ctx: _Context, fan_arrays: tuple, lo: int, hi: int) -> list:
     """Rays lo:hi of the fan through all bounces with the compiled kernels; per bounce None or
     (number of returns, the first arguments of `shading.emit_returns`), which writes them later."""
     dirs_s, omega, gain0, _ = fan_arrays
-    caster, scene, settings, tab, eye = ctx.caster, ctx.scene, ctx.settings, ctx.tab, ctx.eye
+    caster, settings, tab, eye = ctx.caster, ctx.settings, ctx.tab, ctx.eye
     fast = hasattr(caster, "intersect_prim")  # Embree: float32 rays in, primID out, on this thread
     out: list = [None] * settings.max_bounces
     n = hi - lo

@@ -1,5 +1,4 @@
 """Captures written by rimr-sim come back through import-captures as the same dataset."""
-import json
 
 import numpy as np
 import pytest
