@@ -204,15 +204,21 @@ def test_bad_inputs_give_one_line_errors_and_write_nothing(assets, tmp_path, cap
 
 
 def test_ctrl_c_keeps_finished_shards_and_leaves_no_temporary(assets, reference, tmp_path, capsys):
-    out = tmp_path / "interrupted"
-    proc = subprocess.Popen([sys.executable, "-c", "from rimr.cli.sim import main; main()",
-                             *map(str, gen_args(assets, out))], env=dict(os.environ, OMP_NUM_THREADS="1"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while not list(out.glob("shard-*.h5")) and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    # On a loaded machine the run can finish between two polls, before it could be interrupted:
+    # then try again in a fresh folder (the assertions below stay as they are).
+    for attempt in range(4):
+        out = tmp_path / f"interrupted{attempt}"
+        proc = subprocess.Popen([sys.executable, "-c", "from rimr.cli.sim import main; main()",
+                                 *map(str, gen_args(assets, out))], env=dict(os.environ, OMP_NUM_THREADS="1"),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while not list(out.glob("shard-*.h5")) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        finished_first = proc.poll() is not None
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        if not (finished_first and proc.returncode == 0):
+            break
     assert proc.returncode == 130 and "interrupted" in err
     assert not list(out.glob("*.tmp"))
     kept = shard_bytes(out)  # a shard renamed just before the manifest update is adopted on resume
