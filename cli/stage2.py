@@ -27,11 +27,19 @@ PAPER_TABLE_II = {
                   "fscore_mean": 0.5103, "fscore_std": 0.1774},
 }
 
-CONVENTION = ("Chamfer: mean nearest-neighbour Euclidean distance output->GT plus GT->output, metres "
-              "(paper eq. 4). IoU: hard voxelisation on a grid of cubes of the stated edge aligned to the "
-              "object centre, occupied voxels in both / occupied in either. F-score: 2PR/(P+R), precision = "
-              "share of output points within the threshold of a GT point, recall the reverse. GT = all "
-              "ground-truth surface points of the sample; clouds centred on the object box, metric scale.")
+CENTRES = {"coarse": "the mean of the coarse input (no ground truth in the input)",
+           "box": "the true object box centre"}
+
+
+def convention(centers: set[str]) -> str:
+    """How the Stage-2 metrics are computed, for clouds centred as `centers` (task.center) say."""
+    where = " / ".join(CENTRES[c] for c in sorted(centers))
+    return ("Chamfer: mean nearest-neighbour Euclidean distance output->GT plus GT->output, metres "
+            "(paper eq. 4). IoU: hard voxelisation on a grid of cubes of the stated edge with a corner at the "
+            "cloud frame's origin, occupied voxels in both / occupied in either. F-score: 2PR/(P+R), precision "
+            "= share of output points within the threshold of a GT point, recall the reverse. GT = all "
+            f"ground-truth surface points of the sample; all clouds of a sample share one frame, centred on "
+            f"{where}; metric scale.")
 
 
 def _floats(text: str, what: str) -> tuple[float, ...]:
@@ -164,9 +172,10 @@ def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxe
     from rimr.models.stage2_task import predict_clouds
 
     dev = choose_device(device)
-    results, coarse_scores, order = {}, None, []
+    results, coarse_scores, order, centers = {}, None, [], set()
     for ckpt_path in checkpoints:
         G, config, step = _load(ckpt_path, dev)
+        centers.add(config.task.center)
         name = config.task.variant
         if name in results:
             name = f"{name} ({ckpt_path.parent.name})"
@@ -191,7 +200,7 @@ def evaluate_clouds(checkpoints: list[Path], data: Path, split: str | None, voxe
     results["coarse_input"] = summarize(coarse_scores[0])
     results["coarse_input"]["n_points"] = coarse_scores[1]
     results["meta"] = {"data": str(data), "split": split or "all", "voxel_sizes_m": list(voxel_sizes),
-                       "thresholds_m": list(thresholds), "convention": CONVENTION, "methods": order + ["coarse_input"],
+                       "thresholds_m": list(thresholds), "convention": convention(centers), "methods": order + ["coarse_input"],
                        "output_points": output_points}
     results["paper_table_ii"] = PAPER_TABLE_II
     return results
