@@ -86,7 +86,8 @@ class Steps:
         done = self.state.get(name)
         if done and done.get("hash") == digest and all(p.exists() for p in outputs):
             click.echo(f"rimr reproduce: {name}: up to date, skipped", err=True)
-            self.this_run[name] = {"seconds": done.get("seconds", 0.0), "skipped": True}
+            self.this_run[name] = {"seconds": done.get("seconds", 0.0), "skipped": True,
+                                   "revision": done.get("revision", "not recorded")}
             return digest
         resume = bool(done and done.get("hash") == digest and done.get("started"))
         if done and done.get("hash") != digest:  # arguments changed: start this step afresh
@@ -101,9 +102,10 @@ class Steps:
         t0 = time.perf_counter()
         action(resume)
         seconds = time.perf_counter() - t0 + (done.get("seconds", 0.0) if resume and done else 0.0)
-        self.state[name] = {"hash": digest, "finished": True, "seconds": seconds, "args": args}
+        self.state[name] = {"hash": digest, "finished": True, "seconds": seconds, "args": args,
+                            "revision": _revision()}
         self._save()
-        self.this_run[name] = {"seconds": seconds, "skipped": False}
+        self.this_run[name] = {"seconds": seconds, "skipped": False, "revision": self.state[name]["revision"]}
         return digest
 
 

@@ -154,9 +154,10 @@ def write_report(out: Path, *, experiment: str, scale: str, command: str, revisi
         for p in paths:
             lines.append(f"![{caption}]({p.relative_to(out).as_posix()})")
             lines.append("")
-    lines += ["## Steps", "", "| step | seconds | skipped on this run |", "|---|---|---|"]
+    lines += ["## Steps", "", "| step | seconds | skipped on this run | code revision of the step |", "|---|---|---|---|"]
     for name, s in steps.items():
-        lines.append(f"| {name} | {s.get('seconds', 0.0):.1f} | {'yes' if s.get('skipped') else 'no'} |")
+        lines.append(f"| {name} | {s.get('seconds', 0.0):.1f} | {'yes' if s.get('skipped') else 'no'} | "
+                     f"{str(s.get('revision', 'not recorded'))[:12]} |")
     path = out / "report.md"
     tmp = path.with_name("report.md.tmp")
     tmp.write_text("\n".join(lines) + "\n")
