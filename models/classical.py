@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from rimr.dataset.processing import cfar_points
+from rimr.dataset.processing import azimuth_sines, cfar_points, elevation_sines
 from rimr.simulator.rig import Rig
 
 
 def cell_size_cosines(rig: Rig) -> tuple[float, float]:
-    """(du, dv): the direction-cosine width of one azimuth and one elevation cell of the cube."""
-    g = rig.array.grid_unit_wavelengths
-    return 1.0 / (rig.cube.azimuth_bins * g), 1.0 / (rig.cube.elevation_bins * g)
+    """(du, dv): the direction-cosine width of one azimuth and one elevation cell of the cube (the bins
+    are set at the sweep-centre frequency, so they are f0 / fc narrower than 1 / (bins * grid pitch))."""
+    return (float(abs(np.diff(azimuth_sines(rig)[:2])[0])), float(abs(np.diff(elevation_sines(rig)[:2])[0])))
 
 
 def splat_points(points_sensor: np.ndarray, du: float, dv: float, intrinsics: np.ndarray,
