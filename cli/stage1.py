@@ -10,7 +10,7 @@ import click
 
 from rimr.simulator.errors import RimrError
 
-from .training import choose_device, progress, resume_and_fit
+from .training import choose_device, progress, resume_and_fit, training_options
 
 #: the paper's Table I (medians on its own data; HawkEye's row is the mean of its three settings)
 PAPER_TABLE_I = {
@@ -67,14 +67,7 @@ def _check_rig(ds, ckpt: dict, checkpoint: Path, data: Path) -> None:
 
 @click.command("stage1")
 @click.option("--data", required=True, type=click.Path(path_type=Path), help="Generated dataset folder.")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder.")
-@click.option("--config", "config_name", default="paper", show_default=True,
-              help="Preset (paper, cpu) or a TOML file.")
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override a config value, e.g. --set optim.epochs=50 (repeatable).")
-@click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt with the configuration stored there.")
-@click.option("--max-steps", type=int, default=None, help="Stop after this many steps in total.")
-@click.option("--split", default="train", show_default=True, help="Split to train on (train, test, all).")
+@training_options
 def train_command(data, out, config_name, overrides, resume, max_steps, split) -> None:
     """Train G_r2i and D_r2i on (radar cube, depth image) pairs."""
     from rimr.models.config import Config, load_config, parse_override

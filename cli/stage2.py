@@ -9,7 +9,7 @@ import click
 
 from rimr.simulator.errors import RimrError
 
-from .training import choose_device, progress, resume_and_fit
+from .training import choose_device, progress, resume_and_fit, training_options
 
 #: the paper's Table II (its own data; voxel size and F-score threshold are not stated there)
 PAPER_TABLE_II = {
@@ -67,14 +67,7 @@ def _open_data(data: Path, split: str | None, n_points: int, sampling: str, seed
               help="Method: 3drimr (paper), dpn (no D), cln (no IoU), fold (ours: no D, folding decoder).")
 @click.option("--data", required=True, type=click.Path(path_type=Path),
               help="Dataset folder (generated, GT depth) or a Stage-1 prediction folder.")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder.")
-@click.option("--config", "config_name", default="paper", show_default=True,
-              help="Preset (paper, cpu) or a TOML file.")
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override a config value, e.g. --set optim.epochs=50 (repeatable).")
-@click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt with the configuration stored there.")
-@click.option("--max-steps", type=int, default=None, help="Stop after this many steps in total.")
-@click.option("--split", default="train", show_default=True, help="Split to train on (train, test, all).")
+@training_options
 @click.option("--sampling", type=click.Choice(["fps", "random"]), default="fps", show_default=True,
               help="How the union of views is resampled to task.n_points.")
 def train_command(variant, data, out, config_name, overrides, resume, max_steps, split, sampling) -> None:

@@ -10,6 +10,23 @@ import click
 from rimr.simulator.errors import RimrError
 
 
+def training_options(command):
+    """The options every `rimr train STAGE` command takes (applied below --data / --variant)."""
+    options = [
+        click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder."),
+        click.option("--config", "config_name", default="paper", show_default=True,
+                     help="Preset (paper, cpu) or a TOML file."),
+        click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                     help="Override a config value, e.g. --set optim.epochs=50 (repeatable)."),
+        click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt with the configuration stored there."),
+        click.option("--max-steps", type=int, default=None, help="Stop after this many steps in total."),
+        click.option("--split", default="train", show_default=True, help="Split to train on (train, test, all)."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
 def choose_device(name: str):
     """"auto" -> CUDA when present, else CPU; "cuda" without a GPU is a one-line error."""
     import torch
