@@ -31,7 +31,6 @@ import logging
 import os
 import shutil
 import tempfile
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +39,7 @@ from rimr.simulator.dca1000 import read_capture, write_capture
 from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import look_at
 from rimr.simulator.rig import Rig, load_rig
+from rimr.simulator.textfiles import read_toml
 
 from .shards import open_dataset, write_manifest, write_shard
 
@@ -101,10 +101,7 @@ def import_captures(folder: str | Path, out: str | Path, *, overwrite: bool = Fa
     index_path = folder / CAPTURES_FILE
     if not index_path.is_file():
         raise RimrError(f"{index_path}: not found (a capture folder lists its files in {CAPTURES_FILE})")
-    try:
-        index = tomllib.loads(index_path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise RimrError(f"{index_path}: not valid TOML ({exc})") from None
+    index = read_toml(index_path)
     samples = index.get("sample")
     if not isinstance(samples, list) or not samples:
         raise RimrError(f"{index_path}: no [[sample]] entries")

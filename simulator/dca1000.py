@@ -26,6 +26,7 @@ import numpy as np
 from .errors import RimrError
 from .rig import Rig
 from .signal import dequantize_adc, quantize_adc
+from .textfiles import read_json
 
 SIDECAR_FORMAT = "rimr-dca1000"
 SIDECAR_VERSION = 1
@@ -167,10 +168,7 @@ def read_capture(bin_path: str | Path) -> Capture:
         raise RimrError(f"{path}: capture file not found")
     if not side.is_file():
         raise RimrError(f"{path}: sidecar {side.name} not found (chirp and frame configuration)")
-    try:
-        meta = json.loads(side.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise RimrError(f"{side}: not valid JSON ({exc})") from None
+    meta = read_json(side)
     frame = meta.get("frame") if isinstance(meta, dict) else None
     if not isinstance(frame, dict) or any(k not in frame for k in _REQUIRED_FRAME_KEYS):
         raise RimrError(f"{side}: sidecar needs a 'frame' object with {', '.join(_REQUIRED_FRAME_KEYS)}")

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +30,7 @@ import numpy as np
 import trimesh
 
 from .errors import RimrError
+from .textfiles import read_toml
 from .materials import get_material, material_names
 
 log = logging.getLogger(__name__)
@@ -117,10 +117,7 @@ def read_sidecar(folder: str | Path) -> dict[str, dict[str, Any]]:
     path = Path(folder) / SIDECAR_NAME
     if not path.is_file():
         return {}
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise RimrError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path)
     for name, entry in data.items():
         if not isinstance(entry, dict):
             raise RimrError(f"{path}: [{name}] must be a table")

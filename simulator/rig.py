@@ -26,6 +26,7 @@ import numpy as np
 from .errors import RimrError
 from .constants import BOLTZMANN_J_PER_K, REFERENCE_TEMPERATURE_K, SPEED_OF_LIGHT_M_PER_S
 from .geometry import look_at
+from .textfiles import read_toml
 
 
 class RigError(RimrError):
@@ -524,7 +525,7 @@ def _resolve(name_or_path: str | Path, seen: tuple[str, ...] = ()) -> tuple[dict
         if not path.is_file():
             raise RigError(f"{path}: rig file not found")
         source = str(path)
-        data = _read_toml(path.read_text(), source)
+        data = read_toml(path, RigError)  # a non-UTF-8 file is one line too
     else:
         name = str(name_or_path)
         if name not in rig_presets():

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from .errors import RimrError
+from .textfiles import read_toml
 from .geometry import yaw_pose
 from .materials import get_material
 from .meshio import MeshAsset, Part, assign_material, from_trimesh
@@ -116,10 +116,7 @@ def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = N
     if path.suffix == ".toml" or path.is_file():
         if not path.is_file():
             raise RimrError(f"{path}: scenario file not found")
-        try:
-            data = tomllib.loads(path.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise RimrError(f"{path}: not valid TOML ({exc})") from None
+        data = read_toml(path)
         base = get_scenario(str(data.pop("base", "cars")))
         data.setdefault("name", path.stem)
         source = str(path)

@@ -35,12 +35,8 @@ def run_cli(argv, capsys):
 
 
 @pytest.fixture(scope="module")
-def assets(tmp_path_factory):
-    root = tmp_path_factory.mktemp("assets")
-    trimesh.creation.box((4.2, 1.8, 1.4)).export(root / "box.obj")
-    (root / "meshes.toml").write_text('[boxcar]\nfile = "box.obj"\ncategory = "sedan"\n')
-    (root / "rig.toml").write_text('base = "3drimr-2snap"\n[camera]\nwidth = 32\nheight = 24\n')
-    return root
+def assets(boxcar_assets):
+    return boxcar_assets
 
 
 def gen_args(assets, out, *extra, orientations=6, scenario="free-space"):

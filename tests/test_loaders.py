@@ -4,7 +4,6 @@ import os
 import numpy as np
 import pytest
 import torch
-import trimesh
 from torch.utils.data import DataLoader
 
 from rimr.dataset import processing
@@ -18,11 +17,8 @@ os.environ["RIMR_CODE_REVISION"] = "test"
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("loaders")
-    trimesh.creation.box((4.2, 1.8, 1.4)).export(root / "box.obj")
-    (root / "meshes.toml").write_text('[boxcar]\nfile = "box.obj"\ncategory = "sedan"\n')
-    (root / "rig.toml").write_text('base = "3drimr-2snap"\n[camera]\nwidth = 32\nheight = 24\n')
+def data(boxcar_assets):
+    root = boxcar_assets
     config = build_config([root], orientations=2, rig=root / "rig.toml", scenario="free-space", quality="draft",
                           shard_size=1, test_fraction=0.5, cache_cubes=True, gt_points=512)
     run_plan(plan_run(config, root / "data"))
