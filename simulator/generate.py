@@ -271,8 +271,11 @@ def _run_locked(plan: Plan, workers: int, factory: Callable[[GenerateConfig], Sa
     from rimr.dataset.shards import write_shard
 
     cfg = plan.config
-    for j in plan.shards:  # temporaries of this part left by a killed run (other parts may be running)
-        for stale in plan.out.glob(f"{shard_file(j)}.*.tmp"):
+    # Temporaries of this part (shards and its manifest) left by a killed run. We hold the part's
+    # lock, so no live process writes them; other parts may be running and keep theirs.
+    names = [shard_file(j) for j in plan.shards] + [manifest_name(plan.num_shards, plan.shard_index)]
+    for name in names:
+        for stale in plan.out.glob(f"{name}.*.tmp"):
             stale.unlink(missing_ok=True)
     _write_plan_manifest(plan)
     todo = plan.todo

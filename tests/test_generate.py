@@ -117,6 +117,9 @@ def test_kill_and_resume_gives_the_same_bytes(assets, reference, tmp_path, capsy
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     before = json.loads((out / "manifest.json").read_text())
+    # what a kill in the middle of a write leaves (the kill above lands there only sometimes)
+    (out / "manifest.json.99999.tmp").write_text("{")
+    (out / "shard-00001.h5.99999.tmp").write_bytes(b"\x89HDF")
     assert len(before["shards"]) < 3, "the run finished before it could be killed"
     code, _, err = run_cli(gen_args(assets, out), capsys)
     assert code == 0, err
