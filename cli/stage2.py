@@ -53,10 +53,10 @@ def _floats(text: str, what: str) -> tuple[float, ...]:
 
 
 def _open_data(data: Path, split: str | None, n_points: int, sampling: str, seed: int, gt_points: int | None,
-               center: str = "coarse"):
+               center: str = "coarse", augment: bool = False):
     from rimr.dataset.stage2 import Stage2Dataset
     ds = Stage2Dataset(data, split=split, n_points=n_points, sampling=sampling, seed=seed, gt_points=gt_points,
-                       center=center)
+                       center=center, augment=augment)
     if len(ds) == 0:
         raise RimrError(f"{data}: no samples in split {split!r}")
     return ds
@@ -87,7 +87,7 @@ def train_command(variant, data, out, config_name, overrides, resume, max_steps,
         config = load_config(config_name, list(overrides) + [f"task.variant={variant}"], stage="stage2")
     t = config.task
     ds = _open_data(data, None if split == "all" else split, t.n_points, sampling, config.train.seed,
-                    t.gt_points or None, t.center)
+                    t.gt_points or None, t.center, t.augment)
     info = {"data": str(data), "split": split, "sampling": sampling, "samples": len(ds)}
     trainer = Trainer(config, ds, out, make_task, data_info=info, rig_json=ds.data.attrs.get("rig"),
                       on_log=progress)

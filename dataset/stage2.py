@@ -89,6 +89,24 @@ def coarse_points(depth: np.ndarray, intrinsics: np.ndarray, poses: np.ndarray,
     return np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 3), np.float32)
 
 
+def augment_item(coarse: np.ndarray, gt: np.ndarray, box: np.ndarray, center: np.ndarray,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random yaw (uniform) and, with probability 1/2, a mirror x -> -x, applied to centred clouds
+    [K, 3] and to the world box [cx, cy, cz, l, w, h, yaw] about the vertical axis through `center`."""
+    theta = rng.uniform(0.0, 2.0 * np.pi)
+    mirror = rng.random() < 0.5
+    c, s = np.cos(theta), np.sin(theta)
+    m = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    if mirror:
+        m = m @ np.diag([-1.0, 1.0, 1.0])
+    box = np.asarray(box, np.float64).copy()
+    box[:3] = center + m @ (box[:3] - center)
+    yaw = np.pi - box[6] if mirror else box[6]
+    box[6] = (yaw + theta + np.pi) % (2 * np.pi) - np.pi
+    turn = m.T.astype(np.float32)
+    return (coarse @ turn).astype(np.float32), (gt @ turn).astype(np.float32), box.astype(np.float32)
+
+
 class Stage2Dataset(Dataset):
     """Items {"coarse": [n, 3], "gt": [P, 3], "center": [3], "box": [7], "index": int,
     "num_coarse": int (back-projected points before resampling)}; clouds are world minus center.
@@ -99,11 +117,15 @@ class Stage2Dataset(Dataset):
     gt_points: resample the GT cloud to this many points (random, seeded), or None to keep all.
     Call `set_epoch(e)` to draw fresh random subsets each epoch; items are reproducible from
     (seed, index, epoch).
+    augment: for training, turn each item by a random yaw about the vertical axis through `center`
+    and mirror it at a vertical plane with probability 1/2, coarse, GT and box alike. The network sees
+    no world frame, so a turned or mirrored sample is what a turned or mirrored scene and rig would
+    give: each epoch shows every car in a new pose.
     """
 
     def __init__(self, root: str | Path, split: str | None = "train", n_points: int = 1024,
                  sampling: str = "fps", seed: int = 0, center: str = "box", gt_points: int | None = None,
-                 verify: str = "quick", min_depth_m: float = 0.0):
+                 verify: str = "quick", min_depth_m: float = 0.0, augment: bool = False):
         if center not in ("box", "coarse"):
             raise RimrError(f"stage2: center must be 'box' or 'coarse', got {center!r}")
         if sampling not in ("fps", "random"):
@@ -118,7 +140,7 @@ class Stage2Dataset(Dataset):
         self.indices = self.data.indices(split)
         self.intrinsics = np.asarray(self.data.static("camera/intrinsics"), np.float64)
         self.n_points, self.sampling, self.seed, self.center = n_points, sampling, seed, center
-        self.gt_points, self.min_depth_m = gt_points, min_depth_m
+        self.gt_points, self.min_depth_m, self.augment = gt_points, min_depth_m, bool(augment)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -142,6 +164,8 @@ class Stage2Dataset(Dataset):
         gt = np.asarray(d["object/points"], np.float32) - center
         if self.gt_points is not None:
             gt = resample(gt, self.gt_points, "random", rng)
+        if self.augment:
+            coarse, gt, box = augment_item(coarse, gt, box, center, rng)
         return {"coarse": torch.from_numpy(np.ascontiguousarray(coarse, np.float32)),
                 "gt": torch.from_numpy(np.ascontiguousarray(gt, np.float32)),
                 "center": torch.from_numpy(center.astype(np.float32)),

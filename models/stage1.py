@@ -19,6 +19,16 @@ image (rows down = elevation down, columns right = azimuth right) and convolutio
 Depth is handled normalised, d / max_depth_m in [0, 1], 0 = no surface (the sigmoid output). Losses:
 D = LSGAN, mean of MSE(D(cube, real), 1) and MSE(D(cube, fake), 0); G = gan_weight * MSE(D(cube,
 fake), 1) + l1_weight * |fake - real| + perceptual_weight * L_p(fake, real) (paper: 1, 1000, 20).
+
+Foreground head (our option `task.foreground_head`, off in the paper preset). With one sigmoid
+channel, "no surface" is depth 0, so wherever G is unsure whether a pixel is object or background
+(every silhouette, every faint part) the L1 optimum is a blend between 0 and the object's depth: a
+point floating in front of the object. Such points decide closest-point ranging and land in Stage 2's
+coarse cloud. With the head, layer 9 gives two channels: depth d in [0, 1] (sigmoid) and a foreground
+logit f. Losses: l1_weight * mean(|d - real| over true-surface pixels, 0 elsewhere) (the paper's L1 on
+the pixels where depth is defined) + foreground_weight * BCE(f, real > 0) + the GAN and perceptual
+terms on the composite d * sigmoid(f), which D and VGG see as the depth image. A prediction is d where
+f > 0 (probability 1/2), else no surface: depth and the decision to draw a surface no longer mix.
 """
 from __future__ import annotations
 
@@ -55,6 +65,10 @@ class Stage1Config:
     #: (flying pixels, see models/depth_filter.py); 0 = off, as in the paper
     flying_pixel_jump_m: float = 0.0
     flying_pixel_iterations: int = 4
+    #: our option: layer 9 gives two channels, depth and a foreground logit, instead of one depth
+    #: channel where 0 means "no surface" (see "Foreground head" in the module docstring); off = paper
+    foreground_head: bool = False
+    foreground_weight: float = 100.0  #: weight of the foreground head's binary cross-entropy
     gan_weight: float = 1.0
     l1_weight: float = 1000.0
     perceptual_weight: float = 20.0
@@ -86,6 +100,8 @@ class Stage1Config:
         bad = [n for n in self.perceptual_layers if n not in CONV_NAMES]
         if bad or not self.perceptual_layers:
             raise ConfigError(f"task.perceptual_layers {bad or '[]'} unknown; known: {', '.join(CONV_NAMES)}")
+        if self.foreground_weight < 0:
+            raise ConfigError(f"task.foreground_weight must be >= 0, got {self.foreground_weight}")
         for name in ("max_depth_m", "l1_weight"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"task.{name} must be > 0, got {getattr(self, name)}")
@@ -107,6 +123,8 @@ register_task_config("stage1", Stage1Config)
 
 #: initial bias of G's last layer: sigmoid(-4) = 0.018, below any foreground depth / max_depth_m
 OUTPUT_BIAS_INIT = -4.0
+#: with the foreground head: depth starts mid-range, the foreground logit at "mostly background"
+FOREGROUND_BIAS_INIT = (0.0, -2.0)
 
 
 # ------------------------------------------------------------------------------------------ networks
@@ -174,15 +192,20 @@ class GeneratorR2I(nn.Module):
             size, c_in = [s * st for s, st in zip(size, stride)], ch[i]
         self.tail = nn.Sequential(*tail)
         self.tail_size = tuple(size)
-        self.last = nn.ConvTranspose2d(c_in, 1, 3, padding=1)  # layer 9
+        self.outputs = 2 if cfg.foreground_head else 1
+        self.last = nn.ConvTranspose2d(c_in, self.outputs, 3, padding=1)  # layer 9
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """-> [B, 1, H, W] depth in [0, 1]; with the foreground head [B, 2, H, W]: depth, foreground logit."""
         code = self.encoder(x)[:, :, None, None]  # B C6 1 1
         y = self.head(code)  # B ch5 El Az
         y = self.tail(torch.cat([y, skip_map(x, self.k, self.ranges).to(y.dtype)], 1))  # B ch7 h w
         if self.tail_size != self.out_size:
             y = F.interpolate(y, size=self.out_size, mode="bilinear", align_corners=False)
-        return torch.sigmoid(self.last(y))  # B 1 H W
+        y = self.last(y)
+        if self.outputs == 1:
+            return torch.sigmoid(y)  # B 1 H W
+        return torch.cat([torch.sigmoid(y[:, :1]), y[:, 1:]], 1)  # B 2 H W
 
 
 class DepthEncoder(nn.Module):
@@ -271,7 +294,11 @@ class Stage1Task:
         init_weights(D)
         # Most pixels are background (depth 0): start the output near 0 instead of sigmoid(0) = 0.5,
         # i.e. half the maximum depth everywhere, which the first hundreds of steps would spend undoing.
-        nn.init.constant_(G.last.bias, OUTPUT_BIAS_INIT)
+        if G.outputs == 1:
+            nn.init.constant_(G.last.bias, OUTPUT_BIAS_INIT)
+        else:
+            with torch.no_grad():
+                G.last.bias.copy_(torch.tensor(FOREGROUND_BIAS_INIT))
         return {"G": G, "D": D}
 
     def prepare_cube(self, cube: torch.Tensor) -> torch.Tensor:
@@ -284,7 +311,12 @@ class Stage1Task:
         self.real = (depth / self.cfg.max_depth_m).clamp(0, 1)[:, None]  # B 1 H W
 
     def forward(self, G: nn.Module) -> None:
-        self.fake = G(self.cube)  # B 1 H W
+        out = G(self.cube)
+        if out.shape[1] == 1:
+            self.fake, self.fake_depth, self.fake_logit = out, out, None  # B 1 H W
+        else:  # foreground head: the composite depth image is what D and VGG see
+            self.fake_depth, self.fake_logit = out[:, :1], out[:, 1:]
+            self.fake = self.fake_depth * torch.sigmoid(self.fake_logit)
 
     def _judge(self, D: nn.Module, fake: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # Real and fake go through D as one batch: D's last layers work on 1 x 1 maps, where BatchNorm
@@ -300,7 +332,13 @@ class Stage1Task:
 
     def g_losses(self, D: nn.Module | None) -> dict[str, torch.Tensor]:
         c, fake, real = self.cfg, self.fake.float(), self.real
-        out = {"G_l1": c.l1_weight * F.l1_loss(fake, real)}
+        if self.fake_logit is None:
+            out = {"G_l1": c.l1_weight * F.l1_loss(fake, real)}
+        else:
+            surface = (real > 0).to(real.dtype)
+            out = {"G_l1": c.l1_weight * ((self.fake_depth.float() - real).abs() * surface).mean(),
+                   "G_foreground": c.foreground_weight * F.binary_cross_entropy_with_logits(
+                       self.fake_logit.float(), surface)}
         if D is not None and c.gan_weight > 0:
             _, p = self._judge(D, self.fake)
             out["G_gan"] = c.gan_weight * F.mse_loss(p, torch.ones_like(p))
@@ -311,8 +349,12 @@ class Stage1Task:
     @torch.no_grad()
     def predict(self, G: nn.Module, cube: torch.Tensor) -> torch.Tensor:
         """[B, Az, El, R] dataset cubes -> [B, H, W] metric depth at the model's output size, 0 = none."""
-        d = G(self.prepare_cube(cube)).float()[:, 0] * self.cfg.max_depth_m
-        d = torch.where(d >= self.cfg.foreground_min_m, d, torch.zeros_like(d))
+        out = G(self.prepare_cube(cube)).float()
+        d = out[:, 0] * self.cfg.max_depth_m
+        keep = d >= self.cfg.foreground_min_m
+        if out.shape[1] == 2:
+            keep &= out[:, 1] > 0
+        d = torch.where(keep, d, torch.zeros_like(d))
         return drop_flying_pixels(d, self.cfg.flying_pixel_jump_m, self.cfg.flying_pixel_iterations)
 
     def snapshot(self, rows: int = 4) -> np.ndarray:
@@ -326,7 +368,8 @@ class Stage1Task:
             proj = F.interpolate(proj, size=(h, w), mode="nearest")[0, 0]
             proj = proj / proj.max().clamp_min(1e-12)
             tiles = [np.repeat(proj.cpu().numpy()[..., None], 3, -1)]
-            for d in (self.fake[i, 0], self.real[i, 0]):
+            shown = self.fake if self.fake_logit is None else self.fake_depth * (self.fake_logit > 0)
+            for d in (shown[i, 0], self.real[i, 0]):
                 d = d.detach().float().cpu().numpy()
                 rgb = cmap(np.clip(d, 0, 1))[..., :3]
                 rgb[d <= 0] = 0.0

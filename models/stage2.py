@@ -40,6 +40,9 @@ class Stage2Config:
     #: input, as at inference on real captures) or "box" (the true object box centre, which leaks the
     #: object's position into the input); metrics do not depend on it (the same shift for all clouds)
     center: str = "coarse"
+    #: our option: train on randomly turned (yaw) and mirrored items (dataset.stage2.augment_item);
+    #: off in the paper preset
+    augment: bool = False
     #: first shared MLP (ends in the point-feature width)
     mlp1: tuple[int, ...] = (128, 256)
     #: second shared MLP on [point feature, global feature] (ends in the global-feature width)

@@ -283,13 +283,18 @@ class Trainer:
     # ------------------------------------------------------------------------------- loop
     def _loader(self, epoch: int, skip_batches: int) -> DataLoader:
         """The one DataLoader (workers persist across epochs), set to `epoch` after `skip_batches`."""
-        if self._data_loader is None:
+        # A dataset with `set_epoch` draws fresh random subsets each epoch; its workers must then be
+        # made anew each epoch, since persistent workers would keep the copy of the first epoch.
+        per_epoch = callable(getattr(self.dataset, "set_epoch", None))
+        if per_epoch:
+            self.dataset.set_epoch(epoch)
+        if self._data_loader is None or (per_epoch and self.config.train.num_workers > 0):
             workers = self.config.train.num_workers
             self._resumable = _ResumableSampler(self.sampler)
             self._data_loader = DataLoader(
                 self.dataset, batch_size=self.config.optim.batch_size, sampler=self._resumable,
                 num_workers=workers, drop_last=True, pin_memory=self.device.type == "cuda",
-                persistent_workers=workers > 0, worker_init_fn=_worker_init,
+                persistent_workers=workers > 0 and not per_epoch, worker_init_fn=_worker_init,
                 prefetch_factor=4 if workers else None)
         self._resumable.set_epoch(epoch, skip_batches * self.config.optim.batch_size)
         return self._data_loader

@@ -118,6 +118,34 @@ def test_one_training_step_and_seed(tmp_path):
     assert grid.dtype == np.uint8 and grid.shape == (4 * 64, 3 * 64, 3)
 
 
+def test_foreground_head_separates_depth_from_the_surface_decision():
+    _, task, nets = task_for("cpu", overrides=["task.foreground_head=true", "task.perceptual_weight=0",
+                                               "task.flying_pixel_jump_m=0"])
+    G = nets["G"].eval()
+    cube = torch.rand(2, 64, 64, 256)
+    with torch.no_grad():
+        out = G(task.prepare_cube(cube))
+        assert out.shape == (2, 2, 64, 64) and float(out[:, 0].min()) >= 0 and float(out[:, 0].max()) <= 1
+        G.last.weight.zero_()
+        G.last.bias.copy_(torch.tensor([math.log(0.4 / 0.6), 3.0]))  # depth 0.4 * 10 m, surely surface
+        assert torch.allclose(task.predict(G, cube), torch.full((2, 64, 64), 4.0))
+        G.last.bias[1] = -3.0  # same depth, surely no surface
+        assert not task.predict(G, cube).any()
+    # losses: L1 only where the truth has a surface, BCE for the decision
+    batch = TinyStage1(2, (64, 64))
+    task.set_input({k: torch.stack([torch.as_tensor(batch[i][k]) for i in range(2)]) for k in ("cube", "depth")},
+                   torch.device("cpu"))
+    with torch.no_grad():
+        G.last.bias[1] = 0.0  # p = 1/2 everywhere
+        task.forward(G)
+        losses = task.g_losses(None)
+    surface = task.real > 0
+    want_l1 = 1000.0 * ((0.4 - task.real).abs() * surface).mean()
+    assert torch.isclose(losses["G_l1"], want_l1)
+    assert torch.isclose(losses["G_foreground"], torch.tensor(100.0 * math.log(2.0)))
+    assert torch.allclose(task.fake, torch.full_like(task.fake, 0.2))  # the composite D sees
+
+
 def _point_target_if(rig, target):
     return synthesize_if(point_targets([target], rig), rig, method="direct").astype(np.complex64)
 

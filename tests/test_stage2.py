@@ -202,6 +202,35 @@ def test_stage2_dataset_coarse_cloud_lies_on_the_box(tmp_path):
     assert np.median(dist) < 0.05 and dist.max() < 0.19
 
 
+def _distance_to_box(points, box, center):
+    c, s = np.cos(box[6]), np.sin(box[6])
+    q = np.abs((points - (box[:3] - center)) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])) - box[3:6] / 2
+    return np.abs(np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0))
+
+
+def test_stage2_augmentation_turns_and_mirrors_clouds_and_box_together(tmp_path):
+    from rimr.dataset.stage2 import Stage2Dataset
+    root = write_box_dataset(tmp_path / "d")
+    plain = Stage2Dataset(root, split="train", n_points=128, seed=0, center="coarse")
+    turned = Stage2Dataset(root, split="train", n_points=128, seed=0, center="coarse", augment=True)
+    item, yaws = plain[0], []
+    for epoch in range(6):
+        turned.set_epoch(epoch)
+        plain.set_epoch(epoch)
+        a, b = turned[0], plain[0]
+        pa, ga, pb = (x.numpy().astype(float) for x in (a["coarse"], a["gt"], b["coarse"]))
+        center = a["center"].numpy()
+        # a rigid motion about the centre: distances between the clouds are kept ...
+        assert np.allclose(np.linalg.norm(pa, axis=1), np.linalg.norm(pb, axis=1), atol=1e-5)
+        assert np.allclose(pa[:, 2], pb[:, 2], atol=1e-6)
+        # ... and the turned clouds lie on the turned box as the originals lie on theirs
+        assert np.median(_distance_to_box(pa, a["box"].numpy(), center)) < 0.05
+        assert np.median(_distance_to_box(ga, a["box"].numpy(), center)) < 1e-3
+        yaws.append(float(a["box"][6]))
+    assert len({round(y, 3) for y in yaws}) == 6  # a new pose each epoch
+    assert np.median(_distance_to_box(item["gt"].numpy(), item["box"].numpy(), item["center"].numpy())) < 1e-3
+
+
 def test_cli_train_predict_evaluate_end_to_end(tmp_path):
     import json
 
