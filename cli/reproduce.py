@@ -79,18 +79,24 @@ class Steps:
         tmp.replace(self.path)
 
     def run(self, name: str, args: list[str], upstream: list[str], outputs: list[Path],
-            action: Callable[[bool], None]) -> str:
-        """Run `action(resume)` unless the step finished with this hash; returns the step hash."""
-        digest = hashlib.sha256(json.dumps([name, args, [self.state.get(u, {}).get("hash") for u in upstream]])
-                                .encode()).hexdigest()[:16]
+            action: Callable[[bool], None], inputs: Any = None) -> str:
+        """Run `action(resume)` unless the step finished with this hash; returns the step hash.
+
+        The hash covers the arguments, the hashes of the upstream steps and `inputs` (what the
+        arguments name but do not spell out, e.g. the resolved training config of a preset name, so an
+        edited preset retrains)."""
+        key = [name, args, [self.state.get(u, {}).get("hash") for u in upstream]]
+        if inputs is not None:
+            key.append(inputs)
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
         done = self.state.get(name)
-        if done and done.get("hash") == digest and all(p.exists() for p in outputs):
+        if done and done.get("finished") and done.get("hash") == digest and all(p.exists() for p in outputs):
             click.echo(f"rimr reproduce: {name}: up to date, skipped", err=True)
             self.this_run[name] = {"seconds": done.get("seconds", 0.0), "skipped": True,
                                    "revision": done.get("revision", "not recorded")}
             return digest
         resume = bool(done and done.get("hash") == digest and done.get("started"))
-        if done and done.get("hash") != digest:  # arguments changed: start this step afresh
+        if done and done.get("hash") != digest:  # arguments or inputs changed: start this step afresh
             for p in outputs:
                 if p.is_dir():
                     shutil.rmtree(p)
@@ -144,7 +150,12 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
            "--quality", plan["quality"], "--rig", plan["rig"], "--scenario", plan["scenario"], "--seed", str(seed),
            "--workers", str(workers)]
     gen += ["--split", plan["split"]] if "split" in plan else ["--test-fraction", str(plan["test_fraction"])]
-    steps.run("generate", gen, [], [data / "manifest.json"], lambda resume: _invoke(sim_cli, gen))
+    from rimr.simulator.generate_config import build_config
+    gen_config = build_config([mesh_dir], orientations=plan["orientations"], rig=plan["rig"],
+                              scenario=plan["scenario"], seed=seed, quality=plan["quality"],
+                              split=plan.get("split"), test_fraction=plan.get("test_fraction"), check_meshes=False)
+    steps.run("generate", gen, [], [data / "manifest.json"], lambda resume: _invoke(sim_cli, gen),
+              inputs=gen_config.config_hash)
 
     def train_args(stage: str, data_dir: Path, run: Path, extra: list[str]) -> list[str]:
         args = ["train", stage, "--data", str(data_dir), "--out", str(run), "--config", plan[f"{stage}_config"]]
@@ -160,8 +171,15 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
             _invoke(rimr_cli, args + (["--resume"] if resumable else []))
         return action
 
+    def resolved(stage: str) -> dict:
+        """The training config the preset name and overrides stand for (so an edited preset retrains)."""
+        from rimr.models.config import load_config
+        sets = plan[f"{stage}_set"] + ([f"train.device={device}"] if device != "auto" else [])
+        return load_config(plan[f"{stage}_config"], list(sets), stage=stage).to_dict()
+
     t1 = train_args("stage1", data, stage1, [])
-    steps.run("train-stage1", t1, ["generate"], [stage1 / "checkpoint.pt"], trainer(t1, stage1))
+    steps.run("train-stage1", t1, ["generate"], [stage1], trainer(t1, stage1),
+              inputs=resolved("stage1"))
     stage1_opts = []
     if "stage1_flying_pixel_jump_m" in plan:
         stage1_opts = ["--flying-pixel-jump-m", str(plan["stage1_flying_pixel_jump_m"])]
@@ -178,7 +196,8 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
     for variant in plan["variants"]:
         run = out / f"stage2-{variant}"
         t2 = train_args("stage2", pred1, run, ["--variant", variant])
-        steps.run(f"train-stage2-{variant}", t2, ["predict-stage1"], [run / "checkpoint.pt"], trainer(t2, run))
+        steps.run(f"train-stage2-{variant}", t2, ["predict-stage1"], [run], trainer(t2, run),
+                  inputs=resolved("stage2"))
         runs.append(run)
     e2 = ["evaluate", "stage2", *sum((["--checkpoint", str(r / "checkpoint.pt")] for r in runs), []),
           "--data", str(pred1), "--split", "test", "--out", str(out / "eval2"), "--device", device]

@@ -108,3 +108,30 @@ def test_reconstruct_from_captures_and_dataset(tmp_path, smoke_run):
     with pytest.raises(RimrError, match="stage2-3drimr/checkpoint.pt: is a 'stage2' checkpoint"):
         cli.main(args=["reconstruct", "--stage1", str(stage2), "--stage2", str(stage2), "--input", str(caps),
                        "--out", str(tmp_path / "d.ply")], prog_name="rimr", standalone_mode=False)
+
+
+def test_step_ledger_reruns_on_changed_inputs_and_resumes_unfinished(tmp_path):
+    from rimr.cli.reproduce import Steps
+    calls = []
+    run = tmp_path / "run"
+
+    def action(resume):
+        calls.append(resume)
+        run.mkdir(exist_ok=True)
+        (run / "log.csv").write_text(f"run {len(calls)}\n")
+
+    steps = Steps(tmp_path)
+    steps.run("train", ["--config", "cpu"], [], [run], action, inputs={"epochs": 25})
+    Steps(tmp_path).run("train", ["--config", "cpu"], [], [run], action, inputs={"epochs": 25})
+    assert calls == [False]  # same arguments and inputs: skipped
+    # the preset behind the same name changed: the step reruns from scratch, old outputs removed
+    (run / "stale.txt").write_text("from the old run")
+    Steps(tmp_path).run("train", ["--config", "cpu"], [], [run], action, inputs={"epochs": 30})
+    assert calls == [False, False] and not (run / "stale.txt").exists()
+    # a step that started but did not finish (killed) resumes instead of counting as done
+    steps = Steps(tmp_path)
+    steps.state["train"].pop("finished")
+    steps.state["train"]["started"] = True
+    steps._save()
+    Steps(tmp_path).run("train", ["--config", "cpu"], [], [run], action, inputs={"epochs": 30})
+    assert calls == [False, False, True]
