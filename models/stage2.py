@@ -12,6 +12,7 @@ the decoder and in which loss terms are on.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -43,6 +44,9 @@ class Stage2Config:
     #: our option: train on randomly turned (yaw) and mirrored items (dataset.stage2.augment_item);
     #: off in the paper preset
     augment: bool = False
+    #: our option: G turns each coarse cloud into its own ground-plane frame (principal axis of the
+    #: points' x, y; see `canonical_yaw`), runs there, and turns its output back; off = the paper
+    canonical_yaw: bool = False
     #: first shared MLP (ends in the point-feature width)
     mlp1: tuple[int, ...] = (128, 256)
     #: second shared MLP on [point feature, global feature] (ends in the global-feature width)
@@ -183,11 +187,37 @@ class FoldingDecoder(nn.Module):
         return fine, coarse
 
 
+def canonical_yaw(coarse: torch.Tensor) -> torch.Tensor:
+    """Rotations R [B, 3, 3] about z that put each cloud [B, n, 3] into its own ground-plane frame:
+    `coarse @ R` has the principal axis of its (x, y) along +x, signed so that the third moment along
+    it is >= 0 (a deterministic choice between the two ends); `p @ R.T` turns points back.
+
+    The axis of the 2 x 2 covariance is at 1/2 atan2(2 c_xy, c_xx - c_yy). A car's footprint is long,
+    so the axis is its length direction even with outliers; a cloud without a direction (a disc, a
+    point) gets some fixed rotation, which is harmless: the network sees it either way.
+    """
+    xy = coarse[..., :2].float()
+    xy = xy - xy.mean(dim=1, keepdim=True)
+    cxx, cyy, cxy = (xy[..., 0] ** 2).mean(1), (xy[..., 1] ** 2).mean(1), (xy[..., 0] * xy[..., 1]).mean(1)
+    a = 0.5 * torch.atan2(2 * cxy, cxx - cyy)  # B
+    t = xy[..., 0] * torch.cos(a)[:, None] + xy[..., 1] * torch.sin(a)[:, None]
+    a = torch.where((t ** 3).sum(1) < 0, a + math.pi, a)
+    c, s = torch.cos(a), torch.sin(a)
+    zero, one = torch.zeros_like(a), torch.ones_like(a)
+    rot = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1),
+                       torch.stack([zero, zero, one], -1)], 1)  # B 3 3, columns = the frame's axes
+    return rot.to(coarse.dtype)
+
+
 class GeneratorP2P(nn.Module):
-    """G_p2p: coarse cloud [B, n, 3] -> {"points": [B, m, 3]} (+ "coarse" [B, m', 3] for folding)."""
+    """G_p2p: coarse cloud [B, n, 3] -> {"points": [B, m, 3]} (+ "coarse" [B, m', 3] for folding).
+
+    With `cfg.canonical_yaw` the networks work in each input's own frame (`canonical_yaw`); inputs and
+    outputs stay in the caller's frame."""
 
     def __init__(self, cfg: Stage2Config, decoder: str = "fc"):
         super().__init__()
+        self.canonical = cfg.canonical_yaw
         self.encoder = PointNetEncoder(cfg)
         if decoder == "fc":
             self.decoder = FCDecoder(self.encoder.out_features, cfg.m_points, cfg)
@@ -198,10 +228,12 @@ class GeneratorP2P(nn.Module):
         self.decoder_kind = decoder
 
     def forward(self, coarse: torch.Tensor) -> dict[str, torch.Tensor]:
-        out = self.decoder(self.encoder(coarse))
-        if self.decoder_kind == "folding":
-            return {"points": out[0], "coarse": out[1]}
-        return {"points": out}
+        rot = canonical_yaw(coarse).detach() if self.canonical else None
+        out = self.decoder(self.encoder(coarse if rot is None else coarse @ rot))
+        out = {"points": out[0], "coarse": out[1]} if self.decoder_kind == "folding" else {"points": out}
+        if rot is not None:
+            out = {k: v @ rot.transpose(1, 2).to(v.dtype) for k, v in out.items()}
+        return out
 
 
 class DiscriminatorP2P(nn.Module):

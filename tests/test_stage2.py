@@ -47,6 +47,30 @@ def test_encoder_is_permutation_invariant():
     assert torch.allclose(enc(x), enc(x[:, perm]), atol=1e-6)
 
 
+@pytest.mark.parametrize("variant", ["3drimr", "fold"])
+def test_canonical_yaw_makes_the_generator_turn_with_its_input(variant):
+    from rimr.models.stage2 import canonical_yaw
+    torch.manual_seed(0)
+    x = torch.randn(3, 200, 3) * torch.tensor([2.0, 0.8, 0.5])  # car-like footprints, long along x
+    x[:, :30, 0] += 2.5  # one end heavier: the sign of the axis is defined
+    a = torch.tensor([0.0, 0.7, -2.4])
+    c, s, z, o = torch.cos(a), torch.sin(a), torch.zeros(3), torch.ones(3)
+    turn = torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], 1)
+    xt = x @ turn.transpose(1, 2)  # each cloud turned by its own yaw
+    rot = canonical_yaw(xt)
+    assert torch.allclose(rot.transpose(1, 2) @ rot, torch.eye(3).expand(3, 3, 3), atol=1e-6)
+    assert torch.allclose(xt @ rot, x @ canonical_yaw(x), atol=1e-4)  # the same frame whatever the yaw
+    for canonical, equivariant in ((True, True), (False, False)):
+        cfg = tiny_config(variant, f"task.canonical_yaw={str(canonical).lower()}").task
+        G, _ = build_networks(get_variant(variant), cfg)
+        G.eval()
+        with torch.no_grad():
+            out, out_t = G(x), G(xt)
+        for key in out:
+            same = torch.allclose(out_t[key], out[key] @ turn.transpose(1, 2), atol=1e-4)
+            assert same == equivariant, (key, canonical)
+
+
 def test_paper_sizes():
     cfg = load_config("paper", stage="stage2").task
     G, D = build_networks(get_variant(cfg.variant), cfg)
