@@ -76,7 +76,7 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
 
     Rerunning the same command resumes; a folder made with other settings is refused.
     """
-    from rimr.simulator.generate import build_config, plan_run, run_plan
+    from rimr.simulator.generate import _code_revision, build_config, older_shards, plan_run, run_plan
 
     if workers is None:
         workers = max(1, min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
@@ -98,6 +98,10 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
     click.echo(f"rimr-sim: {workers} worker process{'es' if workers > 1 else ''}", err=True)
     if plan.done:
         click.echo(f"rimr-sim: resuming, {len(plan.done)} of {len(plan.shards)} shards already done", err=True)
+        for rev, js in older_shards(plan).items():
+            click.echo(f"rimr-sim: warning: {len(js)} kept shard(s) were written by code revision {rev[:12]}, "
+                       f"this is {_code_revision()[:12]}: same config, but this code may give other bytes; "
+                       "delete them to remake them", err=True)
     bar = _Progress(plan.samples_todo, "generate")
     t0 = time.monotonic()
     try:

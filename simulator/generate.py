@@ -88,13 +88,31 @@ class Plan:
         return sum(len(self.config.shard_range(j)) for j in self.todo)
 
 
-def _shard_config_hash(path: Path) -> str | None:
+def _shard_generator(path: Path) -> dict:
+    """The `generator` attribute of a shard (config hash, package version, code revision), or {}."""
     import h5py
     try:
         with h5py.File(path, "r") as f:
-            return json.loads(f.attrs["generator"]).get("config_hash")
-    except (OSError, KeyError, ValueError):
-        return None
+            return dict(json.loads(f.attrs["generator"]))
+    except (OSError, KeyError, ValueError, TypeError):
+        return {}
+
+
+def _shard_config_hash(path: Path) -> str | None:
+    return _shard_generator(path).get("config_hash")
+
+
+def older_shards(plan: Plan) -> dict[str, list[int]]:
+    """Kept shards written by another code revision than this one: {revision: [shard index]}.
+
+    Their config is this run's (plan_run checks the hash), but a code change since may have changed
+    what that config gives, so a resumed dataset can mix revisions; the caller should say so."""
+    here, out = _code_revision(), {}
+    for j, entry in sorted(plan.done.items()):
+        rev = _shard_generator(plan.out / entry["file"]).get("revision", "unknown")
+        if rev != here:
+            out.setdefault(rev, []).append(j)
+    return out
 
 
 def plan_run(config: GenerateConfig, out: str | Path, *, num_shards: int = 1, shard_index: int = 0) -> Plan:

@@ -5,6 +5,7 @@ sample near 0.1 s (free space) so every run below takes a second or two.
 """
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -103,6 +104,18 @@ def test_same_bytes_for_two_workers_and_split_runs_merged(assets, reference, tmp
     assert [s["sha256"] for s in merged["shards"]] == [s["sha256"] for s in ref["shards"]]
     assert merged["split"] == ref["split"]
     assert len(open_dataset(tmp_path / "merged")) == 6
+
+
+def test_resume_says_when_kept_shards_come_from_another_code_revision(assets, reference, tmp_path, capsys,
+                                                                       monkeypatch):
+    out = tmp_path / "data"
+    shutil.copytree(reference, out)
+    code, _, err = run_cli(gen_args(assets, out), capsys)
+    assert code == 0 and "wrote 0 shards" in err and "warning" not in err  # same revision: silent
+    monkeypatch.setenv("RIMR_CODE_REVISION", "newer")
+    code, _, err = run_cli(gen_args(assets, out), capsys)
+    assert code == 0 and "wrote 0 shards" in err
+    assert "warning: 3 kept shard(s) were written by code revision test, this is newer" in err, err
 
 
 def test_kill_and_resume_gives_the_same_bytes(assets, reference, tmp_path, capsys):
