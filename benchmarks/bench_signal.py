@@ -40,13 +40,14 @@ def random_paths(n: int, seed: int = 0) -> PathSet:
     return PathSet(first, last, interior, amp, np.zeros(n), np.arange(n), bounces)
 
 
-def _timed(fn, repeat: int = 1):
-    """(result, best wall time of `repeat` runs [s]); the best run is the least disturbed one."""
+def _timed(fn, repeat: int = 1, clock=time.perf_counter):
+    """(result, best time of `repeat` runs [s]) on `clock`: wall time by default; the best run is the
+    least disturbed one."""
     best = float("inf")
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = clock()
         out = fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, clock() - t)
     return out, best
 
 
@@ -75,12 +76,7 @@ def car_view_paths() -> tuple[PathSet, str]:
 
 def _cpu_timed(fn, repeat: int):
     """(result, best CPU time of `repeat` runs [s]); CPU time does not grow when others share the cores."""
-    best = float("inf")
-    for _ in range(repeat):
-        t = time.process_time()
-        out = fn()
-        best = min(best, time.process_time() - t)
-    return out, best
+    return _timed(fn, repeat, clock=time.process_time)
 
 
 def bench_if(cases, direct_antennas: int, repeat: int) -> None:

@@ -157,11 +157,14 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
     steps.run("generate", gen, [], [data / "manifest.json"], lambda resume: _invoke(sim_cli, gen),
               inputs=gen_config.config_hash)
 
+    def overrides(stage: str) -> list[str]:
+        return plan[f"{stage}_set"] + ([f"train.device={device}"] if device != "auto" else [])
+
     def train_args(stage: str, data_dir: Path, run: Path, extra: list[str]) -> list[str]:
         args = ["train", stage, "--data", str(data_dir), "--out", str(run), "--config", plan[f"{stage}_config"]]
         if plan[f"{stage}_steps"]:
             args += ["--max-steps", str(plan[f"{stage}_steps"])]
-        for kv in plan[f"{stage}_set"] + ([f"train.device={device}"] if device != "auto" else []):
+        for kv in overrides(stage):
             args += ["--set", kv]
         return args + extra
 
@@ -174,8 +177,7 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
     def resolved(stage: str) -> dict:
         """The training config the preset name and overrides stand for (so an edited preset retrains)."""
         from rimr.models.config import load_config
-        sets = plan[f"{stage}_set"] + ([f"train.device={device}"] if device != "auto" else [])
-        return load_config(plan[f"{stage}_config"], list(sets), stage=stage).to_dict()
+        return load_config(plan[f"{stage}_config"], overrides(stage), stage=stage).to_dict()
 
     t1 = train_args("stage1", data, stage1, [])
     steps.run("train-stage1", t1, ["generate"], [stage1], trainer(t1, stage1),

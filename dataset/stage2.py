@@ -16,6 +16,7 @@ import torch
 from torch.utils.data import Dataset
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.geometry import yaw_pose
 
 from .backproject import depth_to_points
 from .shards import open_dataset
@@ -95,8 +96,7 @@ def augment_item(coarse: np.ndarray, gt: np.ndarray, box: np.ndarray, center: np
     [K, 3] and to the world box [cx, cy, cz, l, w, h, yaw] about the vertical axis through `center`."""
     theta = rng.uniform(0.0, 2.0 * np.pi)
     mirror = rng.random() < 0.5
-    c, s = np.cos(theta), np.sin(theta)
-    m = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    m = yaw_pose(theta)[:3, :3]
     if mirror:
         m = m @ np.diag([-1.0, 1.0, 1.0])
     box = np.asarray(box, np.float64).copy()
