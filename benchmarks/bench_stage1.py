@@ -1,14 +1,19 @@
 """Stage-1 training step: the whole trainer step (data loading included) against the bare networks.
 
 For each preset (cpu, paper) in its own process (so peak memory is that preset's alone):
-- "trainer": the next batch from the trainer's DataLoader (`Stage1Dataset`: cubes made from the IF
-  samples in the workers, as in a real run) plus `Trainer.train_step`, seconds per step;
+- "trainer": the next batch from the trainer's DataLoader (`Stage1Dataset`, as in a real run: cubes
+  made from the IF samples in the workers with task.cube_maker = "loader", or from a batch of IF
+  samples on the training device with "device") plus `Trainer.train_step`, seconds per step;
 - "bare": the same networks, losses and Adam steps written out by hand on one batch already in
   memory, seconds per step; the two alternate, so a changing load on a shared machine hits both;
 and the ratio trainer / bare (target <= 1.2: the loader and the loop must not be the bottleneck),
 plus the process's peak resident memory.
 
     python benchmarks/bench_stage1.py [--data DIR] [--steps 6] [--presets cpu,paper] [--threads 2]
+                                      [--runs loader:1,device:0]
+
+--runs lists the (task.cube_maker, loader workers) pairs to measure: by default the cpu preset's
+(cube_maker = "device", no workers) and the earlier setting (numpy cubes in one worker).
 
 Without --data a small dataset of random IF samples (the DSP cost does not depend on content) is
 written to a temporary folder.
@@ -16,6 +21,7 @@ written to a temporary folder.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import resource
@@ -76,7 +82,7 @@ def bare_step(trainer, cube, real) -> None:
     D.requires_grad_(True)
 
 
-def run_one(preset: str, data: Path, steps: int, workers: int) -> dict:
+def run_one(preset: str, data: Path, steps: int, workers: int, maker: str) -> dict:
     """Trainer steps (next batch from the loader + train_step) and bare steps, alternating, so that
     a changing load on a shared machine hits both alike; medians."""
     import torch
@@ -89,15 +95,17 @@ def run_one(preset: str, data: Path, steps: int, workers: int) -> dict:
     from rimr.models.trainer import Trainer
 
     cfg = load_config(preset, ["train.device=cpu", f"train.num_workers={workers}", "train.image_every=0",
-                               "train.log_every=1000", "train.checkpoint_every=100000"], stage="stage1")
-    ds = Stage1Dataset(data, split="train")
+                               "train.log_every=1000", "train.checkpoint_every=100000",
+                               f"task.cube_maker={maker}"], stage="stage1")
+    ds = Stage1Dataset(data, split="train", return_if=maker == "device")
     with tempfile.TemporaryDirectory() as run:
-        tr = Trainer(cfg, ds, run, build_task, data_info=data_info_of(ds, data, "train"))
+        tr = Trainer(cfg, ds, run, functools.partial(build_task, rig=ds.rig),
+                     data_info=data_info_of(ds, data, "train"))
         batches = iter(tr._loader(0, 0))
         first = next(batches)
         tr.train_step(first)  # warm-up: allocations, worker start
         task = tr.task
-        cube = task.prepare_cube(first["cube"])
+        cube = task.prepare_cube(task.cube_of_batch(first, tr.device))
         real = (F.interpolate(first["depth"][:, None], size=task.out_size, mode="nearest-exact")
                 / task.cfg.max_depth_m).clamp(0, 1)
         bare_step(tr, cube, real)
@@ -114,7 +122,8 @@ def run_one(preset: str, data: Path, steps: int, workers: int) -> dict:
             t_load.append(t1 - t0)
             t_bare.append(t3 - t2)
     med = lambda v: sorted(v)[len(v) // 2]  # noqa: E731
-    return {"preset": preset, "batch": cfg.optim.batch_size, "threads": torch.get_num_threads(), "workers": workers,
+    return {"preset": preset, "cube_maker": maker, "batch": cfg.optim.batch_size, "threads": torch.get_num_threads(),
+            "workers": workers,
             "trainer_s_per_step": med(t_trainer), "bare_s_per_step": med(t_bare),
             "ratio": med([a / b for a, b in zip(t_trainer, t_bare)]), "loader_wait_s": med(t_load),
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -126,13 +135,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--presets", default="cpu,paper")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--runs", default="loader:1,device:0", help="CUBE_MAKER:WORKERS pairs to measure")
+    ap.add_argument("--workers", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--cube-maker", default="device", help=argparse.SUPPRESS)
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
         import torch
         torch.set_num_threads(args.threads)
-        print(json.dumps(run_one(args.one, args.data, args.steps, args.workers)))
+        print(json.dumps(run_one(args.one, args.data, args.steps, args.workers, args.cube_maker)))
         return
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data or Path(tmp) / "data"
@@ -140,15 +151,18 @@ def main() -> None:
             make_dataset(data)
         rows = []
         for preset in args.presets.split(","):
-            env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
-            out = subprocess.run([sys.executable, __file__, "--one", preset, "--data", str(data), "--steps",
-                                  str(args.steps), "--threads", str(args.threads), "--workers", str(args.workers)],
-                                 check=True, capture_output=True, text=True, env=env)
-            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print("| preset | batch | threads | loader workers | trainer step (s) | bare step (s) | ratio (median of pairs) | waiting for data (s) | peak RSS (MiB) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+            for maker, workers in (run.split(":") for run in args.runs.split(",")):
+                env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+                out = subprocess.run([sys.executable, __file__, "--one", preset, "--data", str(data), "--steps",
+                                      str(args.steps), "--threads", str(args.threads), "--workers",
+                                      workers, "--cube-maker", maker],
+                                     check=True, capture_output=True, text=True, env=env)
+                rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print("| preset | cube maker | batch | threads | loader workers | trainer step (s) | bare step (s) | "
+          "ratio (median of pairs) | waiting for data (s) | peak RSS (MiB) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['preset']} | {r['batch']} | {r['threads']} | {r['workers']} | {r['trainer_s_per_step']:.3f} | "
+        print(f"| {r['preset']} | {r['cube_maker']} | {r['batch']} | {r['threads']} | {r['workers']} | {r['trainer_s_per_step']:.3f} | "
               f"{r['bare_s_per_step']:.3f} | {r['ratio']:.2f} | {r['loader_wait_s']:.3f} | "
               f"{r['peak_rss_mib']:.0f} |")
 

@@ -1,6 +1,7 @@
 """rimr train / predict / evaluate stage1: radar cube -> depth image."""
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -23,9 +24,9 @@ COLUMNS = [("ranging_error_m", "ranging", "m"), ("length_error_m", "length", "m"
            ("fictitious_pct", "% fictitious", "%"), ("missed_pct", "% missed", "%")]
 
 
-def _dataset(data: Path, split: str | None):
+def _dataset(data: Path, split: str | None, return_if: bool = False):
     from rimr.dataset.stage1 import Stage1Dataset
-    ds = Stage1Dataset(data, split=None if split in (None, "all") else split)
+    ds = Stage1Dataset(data, split=None if split in (None, "all") else split, return_if=return_if)
     if len(ds) == 0:
         raise RimrError(f"{data}: no Stage-1 items in split {split!r}")
     return ds
@@ -83,9 +84,9 @@ def train_command(data, out, config_name, overrides, resume, max_steps, split) -
         if not resume and ckpt_path.is_file():
             raise RimrError(f"{ckpt_path}: the run folder already has a checkpoint; use --resume or another --out")
         config = load_config(config_name, list(overrides), stage="stage1")
-    ds = _dataset(data, split)
-    trainer = Trainer(config, ds, out, build_task, data_info=data_info_of(ds, data, split),
-                      rig_json=ds.data.attrs.get("rig"), on_log=progress)
+    ds = _dataset(data, split, return_if=config.task.cube_maker == "device")
+    trainer = Trainer(config, ds, out, functools.partial(build_task, rig=ds.rig),
+                      data_info=data_info_of(ds, data, split), rig_json=ds.data.attrs.get("rig"), on_log=progress)
     resume_and_fit(trainer, resume, ckpt_path, f"stage1 ({config.source}) on {len(ds)} views", max_steps)
 
 

@@ -2,8 +2,9 @@
 
 The cube is made from the canonical IF samples on the fly with `dataset.processing` (numpy, in the
 loader workers), read from the float16 cache (`radar/cube`, written with `--cache-cubes`), or left
-to the trainer: with `return_if=True` the item carries the IF samples and the trainer builds cubes on
-its device with `dataset.processing_torch.radar_cube` (then `normalize_cube` below, in torch).
+to the trainer: with `return_if=True` the item carries the IF samples and the Stage-1 task builds a
+batch of cubes on its device (`models.stage1.Stage1Task.cube_of_batch`: `processing_torch.radar_cube`,
+then `normalize_cube` below, in torch; task.cube_maker = "device").
 """
 from __future__ import annotations
 

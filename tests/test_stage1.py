@@ -1,11 +1,13 @@
 """Stage 1: network shapes at both presets, orientation and skip map, one training step, seeds,
 the classical baseline on a point target, and train -> predict -> evaluate through the real CLI."""
+import csv
 import json
 import math
 
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from rimr.cli.main import cli
@@ -93,6 +95,10 @@ def test_orientation_and_skip_map():
     assert with_ranges.shape == (1, 4, 64, 64) and with_ranges[0, 2:, 13, 10].tolist() == [100 / 256, 30 / 256]
     pooled = orient_cube(cube, (2, 2, 2))
     assert pooled.shape == (1, 1, 32, 32, 128) and pooled[0, 0, 6, 5, 50] == 1.0
+    noise = torch.rand(2, 8, 16, 32, generator=torch.Generator().manual_seed(0))
+    for pool in [(2, 2, 2), (2, 1, 4), (1, 4, 1)]:  # strided-slice pooling = max_pool3d of the oriented cube
+        expected = F.max_pool3d(orient_cube(noise), kernel_size=(pool[1], pool[0], pool[2]))
+        assert torch.equal(orient_cube(noise, pool), expected), pool
 
 
 def test_one_training_step_and_seed(tmp_path):
@@ -219,6 +225,15 @@ def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
     assert ckpt["step"] == 4 and ckpt["data_info"]["image_size"] == [48, 64]
     assert json.loads(ckpt["rig"])["camera"]["width"] == 64
     assert (run / "log.csv").read_text().count("\n") == 5  # header + 4 steps
+    # cubes made from IF batches in the trainer instead of the loader: the same first step (same seed)
+    _cli(["train", "stage1", *common, "--set", "task.cube_maker=device", "--out", str(tmp_path / "run-device"),
+          "--max-steps", "1"])
+    assert load_checkpoint(tmp_path / "run-device" / "checkpoint.pt")["config"]["task"]["cube_maker"] == "device"
+    first = [next(csv.DictReader((folder / "log.csv").open())) for folder in (run, tmp_path / "run-device")]
+    # The cubes agree to float32 rounding (1.2e-7), and G's first L1 loss with them (measured: noise of
+    # 1e-7 on the cube moves it by 1e-5 relative). D's losses are not compared: at initialisation its
+    # BatchNorm layers see near-constant activations and amplify the same noise to 1e-2 relative.
+    assert float(first[1]["G_l1"]) == pytest.approx(float(first[0]["G_l1"]), rel=1e-4)
 
     _cli(["predict", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--out", str(pred),
           "--workers", "0"])
