@@ -1,8 +1,11 @@
 """What both command-line tools share: one-line errors with a non-zero exit, logging, progress."""
 from __future__ import annotations
 
+import contextlib
 import logging
+import signal
 import sys
+import threading
 
 import click
 
@@ -12,11 +15,47 @@ from rimr.simulator.errors import RimrError
 EXIT_BAD_INPUT = 2
 
 
+_ctrl_c = {"seen": False}
+
+
+def raise_if_interrupted() -> None:
+    """Raise KeyboardInterrupt if a Ctrl-C came during this command and was dropped.
+
+    Python prints and drops an exception raised inside a finaliser or weakref callback ("Exception
+    ignored in ..."), KeyboardInterrupt included, so a Ctrl-C that lands there would be lost and the run
+    would go on (seen in generate, in a WeakValueDictionary callback). `run_cli` notes every Ctrl-C;
+    long loops call this between units of work (a sample, a log record) to act on one that was dropped.
+    """
+    if _ctrl_c["seen"]:
+        raise KeyboardInterrupt
+
+
+def _note_ctrl_c(signum, frame) -> None:
+    _ctrl_c["seen"] = True
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _noting_ctrl_c():
+    """Note every Ctrl-C while a command runs (only where Python's own handler is installed)."""
+    _ctrl_c["seen"] = False
+    install = (threading.current_thread() is threading.main_thread()
+               and signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+    if install:
+        signal.signal(signal.SIGINT, _note_ctrl_c)
+    try:
+        yield
+    finally:
+        if install:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def run_cli(group: click.Group, prog: str, argv: list[str] | None = None) -> None:
-    """Run a click group; bad input becomes one line on stderr and exit status 2."""
+    """Run a click group; bad input becomes one line on stderr and exit status 2; Ctrl-C exits 130."""
     logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s", stream=sys.stderr)
     try:
-        group.main(args=argv, prog_name=prog, standalone_mode=False)
+        with _noting_ctrl_c():
+            group.main(args=argv, prog_name=prog, standalone_mode=False)
     except click.exceptions.Abort:
         click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)

@@ -10,6 +10,8 @@ import click
 
 from rimr.simulator.errors import RimrError
 
+from .common import raise_if_interrupted
+
 
 class _Progress:
     """tqdm on stderr with rate and ETA; plain lines when stderr is not a terminal."""
@@ -23,6 +25,7 @@ class _Progress:
         self.total, self.done, self.t0, self.last = total, 0, time.monotonic(), 0.0
 
     def __call__(self, n: int) -> None:
+        raise_if_interrupted()
         self.bar.update(n)
         self.done += n
         now = time.monotonic()

@@ -9,6 +9,8 @@ import click
 
 from rimr.simulator.errors import RimrError
 
+from .common import raise_if_interrupted
+
 
 def training_options(command):
     """The options every `rimr train STAGE` command takes (applied below --data / --variant)."""
@@ -46,6 +48,7 @@ def hms(seconds: float) -> str:
 
 def progress(record: dict) -> None:
     """One progress line per trainer log record: losses, speed and ETA."""
+    raise_if_interrupted()
     losses = " ".join(f"{k}={v:.4g}" for k, v in record.items() if k.startswith(("G_", "D_")))
     click.echo(f"rimr: step {record['step']} epoch {record['epoch']} lr {record['lr']:.2e} {losses} "
                f"{record['it_per_s']:.2f} it/s ETA {hms(record['eta_s'])}", err=True)

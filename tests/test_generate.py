@@ -241,6 +241,50 @@ def test_ctrl_c_keeps_finished_shards_and_leaves_no_temporary(assets, reference,
     assert shard_bytes(out) == shard_bytes(reference)
 
 
+def test_ctrl_c_dropped_by_python_in_a_weakref_callback_still_stops_the_command(monkeypatch):
+    # Python drops a KeyboardInterrupt raised inside a weakref callback ("Exception ignored in"); a
+    # generate run once went on to the end after such a Ctrl-C. run_cli notes the Ctrl-C, and the
+    # progress callbacks of generate and of training act on it.
+    import weakref
+
+    import click
+
+    from rimr.cli import common, training
+    from rimr.cli.sim_generate import _Progress
+
+    dropped, steps = [], []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+
+    @click.group()
+    def group():
+        pass
+
+    @group.command("work")
+    def work():
+        class Thing:
+            pass
+
+        thing = Thing()
+        weakref.finalize(thing, os.kill, os.getpid(), signal.SIGINT)
+        del thing  # the finaliser sends Ctrl-C; its KeyboardInterrupt is raised in the callback and dropped
+        steps.append("went on")
+        common.raise_if_interrupted()
+        steps.append("not reached")
+
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with pytest.raises(SystemExit) as exc:
+        common.run_cli(group, "t", ["work"])
+    assert exc.value.code == 130
+    assert dropped == [KeyboardInterrupt] and steps == ["went on"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+    monkeypatch.setitem(common._ctrl_c, "seen", True)
+    with pytest.raises(KeyboardInterrupt):
+        _Progress(3, "generate")(1)
+    with pytest.raises(KeyboardInterrupt):
+        training.progress({"step": 1, "epoch": 0, "lr": 1e-3, "it_per_s": 1.0, "eta_s": 1.0})
+
+
 def test_views_cached_cubes_and_sar_reference(assets, tmp_path, capsys):
     out = tmp_path / "extras"
     code, _, err = run_cli(gen_args(assets, out, "--views", 2, "--cache-cubes", "--sar-reference", orientations=1),
