@@ -143,6 +143,10 @@ class AntennaPattern:
     az_half_power_beamwidth_deg: float = 100.0  #: full width at -3 dB in azimuth [deg]
     el_half_power_beamwidth_deg: float = 40.0  #: full width at -3 dB in elevation [deg]
     floor_db: float = -30.0  #: gain floor relative to peak, also behind the board [dB]
+    #: linear polarisation of every TX and RX element: the angle of E on the board from horizontal
+    #: (+x, right) toward up [deg]; 90 = vertical. The IWR6843ISK's series-fed patch columns run
+    #: vertically, so their E-plane (and polarisation) is vertical.
+    polarization_deg: float = 90.0
 
     def __post_init__(self) -> None:
         for name in ("az_half_power_beamwidth_deg", "el_half_power_beamwidth_deg"):
@@ -151,6 +155,23 @@ class AntennaPattern:
                 raise RigError(f"antenna.{name} must be in (0, 180), got {value!r}")
         if self.floor_db >= 0:
             raise RigError(f"antenna.floor_db must be negative, got {self.floor_db!r}")
+        if not (isinstance(self.polarization_deg, (int, float)) and math.isfinite(self.polarization_deg)):
+            raise RigError(f"antenna.polarization_deg must be a number, got {self.polarization_deg!r}")
+
+    def polarization(self, directions: np.ndarray) -> np.ndarray:
+        """Unit field vectors [..., 3] (sensor frame) that the elements radiate, and receive best,
+        toward unit `directions` [..., 3]: Ludwig's third definition for a linear element whose
+        polarisation on the board is `polarization_deg`, smooth everywhere in front of the board.
+        For a direction (x, y, z): e_x = (1 - x^2/(1+z), -x y/(1+z), -x),
+        e_y = (-x y/(1+z), 1 - y^2/(1+z), -y); e = cos(psi) e_x - sin(psi) e_y (up is -y)."""
+        d = np.asarray(directions, float)
+        x, y, z = d[..., 0], d[..., 1], d[..., 2]
+        w = 1.0 / np.maximum(1.0 + z, 1e-12)
+        ex = np.stack([1.0 - x * x * w, -x * y * w, -x], axis=-1)
+        ey = np.stack([-x * y * w, 1.0 - y * y * w, -y], axis=-1)
+        psi = math.radians(self.polarization_deg)
+        e = math.cos(psi) * ex - math.sin(psi) * ey
+        return e / np.linalg.norm(e, axis=-1, keepdims=True)
 
     def _exponent(self, hpbw_deg: float) -> float:
         return math.log(0.5) / math.log(math.cos(math.radians(hpbw_deg) / 2.0))

@@ -1,0 +1,835 @@
+"""Radar ray tracing by shooting and bouncing ray tubes with physical optics (SBR-PO) -> `PathSet`.
+
+The model (docs/physics.md has the derivation and the checks):
+- The radar's field of view is cut into cells of a grid in azimuth and elevation; each cell is a
+  ray tube bounded by the four rays through its corners. Corner rays are shared by neighbouring
+  tubes, so on a smooth surface the footprints of neighbouring tubes tile it without gaps or
+  overlaps, whatever the ray density.
+- Rays bounce specularly (and continue through window glass, a thin slab) up to `max_bounces`.
+  Every ray carries its field vector: the antenna's polarisation at launch, then the complex
+  TE / TM reflection or transmission coefficients of every interaction, and the unfolded length.
+- A tube whose four corners hit one plane (within `plane_tol_wavelengths`) of one object and
+  material is regular: its footprint there is the quad of the four hit points. It radiates toward
+  the radar by the physical-optics integral over that footprint: the induced surface currents of
+  the local plane wave (with the reflection coefficients), times the exact integral of the
+  linear-phase footprint (area x sinc x sinc of the two-way path change across its edges), with the
+  field of a tube of power P_t G_t dOmega / (4 pi) spread over its cross-section there. The sum
+  over tubes is therefore the PO integral over the lit surface, and a plate, a sphere or a corner
+  converges to its PO answer instead of growing with the number of rays.
+- A tube whose corners disagree (an edge, a silhouette, a shadow line, a curved patch) is split
+  into four and traced again, `refine_levels` times. At the finest level a curved tube counts as
+  regular, and a tube across a boundary gives each surface it touches the share of the cell's
+  footprint (projected on that surface's plane) of the corners that hit it.
+- Rough surfaces lose coherent power as exp(-(2 k h cos)^2) and scatter it diffusely (Lambertian,
+  a hashed speckle phase per surface cell): the power, not the amplitude, is per tube, so it too is
+  independent of the ray step. A multi-bounce path that ends diffusely is also emitted reversed
+  (diffuse first, then the same specular chain), its reciprocal twin.
+- A return after two or more reflections, or through glass, needs its last leg to the radar free:
+  one return ray per corner (tubes with mixed visibility refine like any boundary), and glass on
+  that leg multiplies the field by its transmission.
+- First-order edge diffraction of conductor edges is added by `simulator/edges.py`.
+
+IF amplitudes are the complex conjugates of the physical amplitudes (the IF model's exp(+j k L)),
+in sqrt(W) at the receiver input. The wavelength is the sweep centre's, f0 + B / 2.
+Everything is deterministic: the same scene, rig and settings give the same bytes.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from functools import lru_cache
+
+import numpy as np
+
+from .backends import RayCaster, resolve_caster
+from .constants import SPEED_OF_LIGHT_M_PER_S
+from .errors import RimrError
+from .geometry import invert_pose, transform_points
+from .paths import KIND_DIFFUSE, KIND_PO, KIND_SLAB, PathSet
+from .rig import Rig
+from .scene import Scene
+from . import sbr_kernels as kern
+
+log = logging.getLogger(__name__)
+
+FOUR_PI = 4.0 * math.pi
+SQ_DEG_SR = math.radians(1.0) ** 2  #: one square degree [sr]
+#: bits of the interaction code in a ray key (one bit per interaction: 0 reflect, 1 transmit)
+_CODE_BITS = 12
+#: corner order of a cell: (0, 0), (1, 0), (1, 1), (0, 1) in (azimuth, elevation) steps
+_CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.int64)
+#: tubes whose field has fallen below this (relative to the launch field) stop bouncing
+_MIN_FIELD = 1e-3
+#: rays per casting job on the tracer's threads
+_CAST_BLOCK = 16384
+
+
+@dataclass(frozen=True)
+class TraceSettings:
+    """Ray density, field of view, bounces, refinement and pruning of the SBR-PO tracer."""
+
+    angular_step_deg: float = 0.25  #: tube grid pitch in azimuth and elevation [deg]
+    az_fov_deg: tuple[float, float] = (-60.0, 60.0)  #: azimuth limits of the ray fan [deg]
+    #: elevation limits [deg]; down to -90 so the fan reaches the ground at the radar's foot
+    el_fov_deg: tuple[float, float] = (-90.0, 40.0)
+    #: below this elevation the fan sees only the ground near the radar and uses a coarser pitch
+    near_el_deg: float = -25.0
+    near_step_factor: int = 3  #: pitch multiplier below near_el_deg
+    max_bounces: int = 3  #: scattering points per path (1 = direct returns only)
+    refine_levels: int = 3  #: times a tube across a boundary is split into four
+    plane_tol_wavelengths: float = 1.0 / 32.0  #: how far a corner may leave its tube's plane
+    diffuse: bool = True  #: diffuse scattering of rough surfaces
+    edges: bool = True  #: first-order edge diffraction of conductor edges
+    power_floor_db: float | None = -60.0  #: drop returns below this, re noise power / sample, per deg^2
+    max_range_m: float | None = None  #: None = the chirp's unambiguous range
+    speckle_cell_m: float = 0.005  #: surface cell that shares one speckle phase [m]
+    offset_m: float = 1e-4  #: ray origins leave surfaces by this along the normal [m]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "az_fov_deg", tuple(float(v) for v in self.az_fov_deg))
+        object.__setattr__(self, "el_fov_deg", tuple(float(v) for v in self.el_fov_deg))
+        step = self.angular_step_deg
+        if not (isinstance(step, (int, float)) and math.isfinite(step) and 0 < step <= 5):
+            raise RimrError(f"trace: angular_step_deg must be in (0, 5], got {step!r}")
+        lo, hi = self.az_fov_deg
+        if not -90 <= lo < hi <= 90:
+            raise RimrError(f"trace.az_fov_deg {self.az_fov_deg} must be increasing within [-90, 90]")
+        lo, hi = self.el_fov_deg
+        if not -90 <= lo < hi <= 90:
+            raise RimrError(f"trace.el_fov_deg {self.el_fov_deg} must be increasing within [-90, 90]")
+        if not isinstance(self.max_bounces, int) or not 1 <= self.max_bounces <= 10:
+            raise RimrError(f"trace.max_bounces must be an integer in 1..10, got {self.max_bounces!r}")
+        if not isinstance(self.refine_levels, int) or not 0 <= self.refine_levels <= 6:
+            raise RimrError(f"trace.refine_levels must be an integer in 0..6, got {self.refine_levels!r}")
+        if not isinstance(self.near_step_factor, int) or not 1 <= self.near_step_factor <= 8:
+            raise RimrError(f"trace.near_step_factor must be an integer in 1..8, got {self.near_step_factor!r}")
+        if not 0 < self.plane_tol_wavelengths <= 1:
+            raise RimrError(f"trace.plane_tol_wavelengths must be in (0, 1], got {self.plane_tol_wavelengths!r}")
+        if self.speckle_cell_m <= 0 or self.offset_m <= 0:
+            raise RimrError("trace.speckle_cell_m and trace.offset_m must be positive")
+
+    @property
+    def step_deg(self) -> float:
+        return float(self.angular_step_deg)
+
+
+#: presets: the same finest tube (about 0.03 deg) at every preset; draft and high differ in the
+#: coarse grid, which sets how finely curved surfaces and small features are resolved
+TRACE_PRESETS = {
+    "draft": TraceSettings(angular_step_deg=0.5, max_bounces=2, refine_levels=4),
+    "default": TraceSettings(),
+    "high": TraceSettings(angular_step_deg=0.1, max_bounces=4, refine_levels=2),
+}
+
+
+def trace_settings(preset: str = "default", **overrides) -> TraceSettings:
+    """A preset (KeyError listing them if unknown) with field overrides."""
+    if preset not in TRACE_PRESETS:
+        raise KeyError(f"unknown trace preset {preset!r}; presets: {', '.join(TRACE_PRESETS)}")
+    try:
+        return replace(TRACE_PRESETS[preset], **overrides)
+    except TypeError as exc:
+        raise RimrError(f"trace settings: {exc}") from None
+
+
+def sweep_centre_frequency_hz(rig: Rig) -> float:
+    """f0 + B / 2: the frequency at which the tracer evaluates scattering."""
+    return rig.chirp.start_freq_hz + 0.5 * rig.chirp.bandwidth_hz
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Band:
+    """A product grid of tubes over [az0, az0 + n_az daz] x [el0, el0 + n_el del] (radians)."""
+
+    az0: float
+    el0: float
+    d_az: float
+    d_el: float
+    n_az: int
+    n_el: int
+
+    def directions(self, level: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Sensor-frame unit directions [N, 3] of the grid corners (i, j) at refinement `level`."""
+        f = 1.0 / (1 << level)
+        az = self.az0 + i * (self.d_az * f)
+        el = self.el0 + j * (self.d_el * f)
+        c = np.cos(el)
+        return np.stack([c * np.sin(az), -np.sin(el), c * np.cos(az)], axis=-1)
+
+    def solid_angle(self, level: int, j: np.ndarray) -> np.ndarray:
+        """Solid angle [N] of the cells in row j at `level` [sr]."""
+        f = 1.0 / (1 << level)
+        el = self.el0 + j * (self.d_el * f)
+        return self.d_az * f * (np.sin(el + self.d_el * f) - np.sin(el))
+
+    def cells(self) -> np.ndarray:
+        """Level-0 cells [C, 2] (i, j), row-major by elevation."""
+        j, i = np.meshgrid(np.arange(self.n_el), np.arange(self.n_az), indexing="ij")
+        return np.stack([i.ravel(), j.ravel()], axis=1).astype(np.int64)
+
+
+def fan_bands(settings: TraceSettings) -> list[Band]:
+    """The tube grids of the field of view: the near-ground band (coarser) and the main band."""
+    step = math.radians(settings.step_deg)
+    az0, az1 = (math.radians(v) for v in settings.az_fov_deg)
+    el0, el1 = (math.radians(v) for v in settings.el_fov_deg)
+    split = min(max(math.radians(settings.near_el_deg), el0), el1)
+    bands = []
+    for lo, hi, s in ((el0, split, step * settings.near_step_factor), (split, el1, step)):
+        if hi - lo <= 1e-12:
+            continue
+        n_az = max(1, int(math.ceil((az1 - az0) / s - 1e-9)))
+        n_el = max(1, int(math.ceil((hi - lo) / s - 1e-9)))
+        bands.append(Band(az0, lo, (az1 - az0) / n_az, (hi - lo) / n_el, n_az, n_el))
+    return bands
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Tables:
+    """Per-triangle and per-material arrays the kernels read."""
+
+    v0: np.ndarray
+    normals: np.ndarray
+    obj: np.ndarray
+    mat: np.ndarray
+    local: np.ndarray
+    eps: np.ndarray
+    thickness: np.ndarray
+    rms: np.ndarray
+    slab_tri: np.ndarray  #: [T] bool: the triangle is a slab (glass)
+
+
+def _tables(scene: Scene, freq_hz: float) -> _Tables:
+    soup = scene.soup
+    mats = soup.materials
+    return _Tables(np.ascontiguousarray(soup.triangles[:, 0], np.float64),
+                   np.ascontiguousarray(soup.normals, np.float64),
+                   np.ascontiguousarray(soup.object_id, np.int32),
+                   np.ascontiguousarray(soup.material_index, np.int32),
+                   np.ascontiguousarray(soup.local_triangle, np.int64),
+                   np.array([m.complex_permittivity(freq_hz) for m in mats], np.complex128),
+                   np.array([m.thickness_m for m in mats], np.float64),
+                   np.array([m.rms_height_m for m in mats], np.float64),
+                   np.array([m.is_slab for m in mats], bool)[soup.material_index])
+
+
+@dataclass
+class _View:
+    """One radar view: the scene's caster and tables, the pose, and the radar constants."""
+
+    caster: object
+    tab: _Tables
+    settings: TraceSettings
+    rig: Rig
+    eye: np.ndarray
+    rot: np.ndarray
+    w2s: np.ndarray
+    k: float
+    lam: float
+    max_len: float
+    floor_amp: float
+    tx_peak: float
+    rx_peak: float
+    speckle_seed: np.uint64
+    threads: int
+
+
+def _threads() -> int:
+    env = os.environ.get("RIMR_RAY_THREADS")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise RimrError(f"RIMR_RAY_THREADS={env!r} must be an integer") from None
+    try:
+        return max(1, min(8, len(os.sched_getaffinity(0))))
+    except AttributeError:
+        return max(1, min(8, os.cpu_count() or 1))
+
+
+@lru_cache(maxsize=4)
+def _pool_for(threads: int, pid: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(threads, thread_name_prefix="rimr-sbr")
+
+
+def _cast(view: _View, org: np.ndarray, dirs: np.ndarray, tmax: np.ndarray) -> np.ndarray:
+    """Closest-hit triangle [N] int64 (-1 = miss) of rays with tmax [N]."""
+    n = len(org)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    caster = view.caster
+    fast = getattr(caster, "intersect_prim", None)
+    if fast is None:
+        return np.asarray(caster.intersect(org, dirs, tmax).triangle, np.int64)
+    o32 = np.ascontiguousarray(org, np.float32)
+    d32 = np.ascontiguousarray(dirs, np.float32)
+    t32 = np.ascontiguousarray(np.maximum(tmax, 0.0), np.float32)
+    if view.threads <= 1 or n <= _CAST_BLOCK:
+        return np.asarray(fast(o32, d32, t32), np.int64)
+    edges = list(range(0, n, _CAST_BLOCK)) + [n]
+    parts = list(_pool_for(view.threads, os.getpid()).map(
+        lambda ab: fast(o32[ab[0]:ab[1]], d32[ab[0]:ab[1]], t32[ab[0]:ab[1]].copy()), zip(edges[:-1], edges[1:])))
+    return np.concatenate(parts).astype(np.int64)
+
+
+def _lookup(keys: np.ndarray, want: np.ndarray) -> np.ndarray:
+    """Index into the sorted `keys` of every entry of `want` (any shape), -1 where absent."""
+    flat = want.ravel()
+    pos = np.searchsorted(keys, flat)
+    pos = np.minimum(pos, len(keys) - 1) if len(keys) else np.zeros_like(pos)
+    ok = (keys[pos] == flat) if len(keys) else np.zeros(len(flat), bool)
+    return np.where(ok, pos, -1).reshape(want.shape)
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(1 << 10)], np.int64)
+
+
+def _return_classes(view: _View, p: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Return-leg class of surface points p [N, 3] (normals n facing the arriving ray) toward the
+    radar: RET_FREE, RET_GLASS (the first thing on the way is a slab) or RET_BLOCKED (an opaque
+    surface, or the radar is behind the surface)."""
+    out = np.full(len(p), kern.RET_BLOCKED, np.int8)
+    if len(p) == 0:
+        return out
+    w = view.eye - p
+    dist = np.linalg.norm(w, axis=1)
+    w /= dist[:, None]
+    front = np.einsum("ij,ij->i", w, n) > 0
+    org = p + view.settings.offset_m * n
+    prim = _cast(view, org[front], w[front], dist[front] - 2 * view.settings.offset_m)
+    cls = np.where(prim < 0, kern.RET_FREE, np.where(view.tab.slab_tri[np.maximum(prim, 0)], kern.RET_GLASS,
+                                                     kern.RET_BLOCKED)).astype(np.int8)
+    out[front] = cls
+    return out
+
+
+def _glass_return(view: _View, cen: np.ndarray, vecs: list[np.ndarray]) -> None:
+    """Multiply the radiated field vectors `vecs` ([N, 3] each, in place) of footprints at cen [N, 3]
+    by the transmission of every slab on their way to the radar; zero where an opaque surface is
+    on the way. At most four slabs are crossed."""
+    tab, off = view.tab, view.settings.offset_m
+    w = view.eye - cen
+    dist = np.linalg.norm(w, axis=1)
+    w /= dist[:, None]
+    org, left, live = cen.copy(), dist.copy(), np.arange(len(cen))
+    for _ in range(4):
+        if not len(live):
+            return
+        prim = _cast(view, org[live], w[live], left[live] - 2 * off)
+        hit = prim >= 0
+        if not hit.any():
+            return
+        idx, tri = live[hit], prim[hit]
+        glass = tab.slab_tri[tri]
+        for v in vecs:
+            v[idx[~glass]] = 0.0
+        idx, tri = idx[glass], tri[glass]
+        nrm = tab.normals[tri]
+        dn = np.einsum("ij,ij->i", w[idx], nrm)
+        t = np.einsum("ij,ij->i", tab.v0[tri] - org[idx], nrm) / np.where(dn == 0, 1.0, dn)
+        nrm = np.where((dn > 0)[:, None], -nrm, nrm)
+        for r, i in enumerate(idx):
+            cos_i = abs(dn[r])
+            _, _, _, t_te, t_tm = kern.surface_coefficients(cos_i, tab.mat[tri[r]], tab.eps, tab.thickness, tab.rms,
+                                                            view.k)
+            for v in vecs:
+                v[i] = np.array(kern.apply_te_tm(*v[i], *w[i], *nrm[r], t_te, t_tm, *w[i]))
+        org[idx] = org[idx] + (t + off)[:, None] * w[idx]
+        left[idx] = left[idx] - t - off
+        live = idx
+
+
+def _amplitudes(view: _View, cen: np.ndarray, f_po: np.ndarray, f_d: np.ndarray, curv: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """IF amplitudes (PO part, diffuse part) [N] of footprints at cen [N, 3] (world) radiating the
+    vectors f_po, f_d: projected on the receive polarisation, times sqrt(G_r) lambda / (4 pi R)."""
+    s = transform_points(view.w2s, cen)
+    r = np.linalg.norm(s, axis=1)
+    d_s = s / r[:, None]
+    gain = view.rx_peak * view.rig.antenna.relative_gain(d_s)
+    e_rx = view.rig.antenna.polarization(d_s) @ view.rot.T  # world
+    scale = np.sqrt(gain) * view.lam / (FOUR_PI * r)
+    a_po = np.einsum("ij,ij->i", e_rx, f_po) * scale
+    a_d = np.einsum("ij,ij->i", e_rx, f_d) * scale
+    # IF sign: the conjugate of the physical amplitude; the curvature phase is a path phase
+    return np.conj(a_po) * np.exp(1j * curv), np.conj(a_d)
+
+
+@dataclass
+class _Tubes:
+    """Live tubes of one level at one bounce."""
+
+    cell: np.ndarray  #: [T] index into the level's cells
+    code: np.ndarray  #: [T] interaction code (bit per interaction, 1 = transmitted)
+    src: np.ndarray  #: [T, 3] image source of the incident wave (world)
+    first: np.ndarray  #: [T, 3] first reflection point (world), NaN before it
+    nv: np.ndarray  #: [T] reflection points so far
+
+    def take(self, idx) -> "_Tubes":
+        return _Tubes(self.cell[idx], self.code[idx], self.src[idx], self.first[idx], self.nv[idx])
+
+
+def _reflect_points(src: np.ndarray, cen: np.ndarray, nq: np.ndarray) -> np.ndarray:
+    d = np.einsum("ij,ij->i", src - cen, nq)
+    return src - 2.0 * d[:, None] * nq
+
+
+class _Emitter:
+    """The point terms of one level. They are kept apart by cell until the level's refinement is
+    known (a cell refined at a later bounce drops its terms); then terms that sit on one ray-grid
+    point at one bounce (a corner ray, or the middle of an edge between two corner rays) are summed
+    into one path: inside a smooth surface the edge terms of neighbouring tubes cancel there."""
+
+    def __init__(self) -> None:
+        self.cols: list[tuple] = []
+        self.unique = 0
+
+    def next_keys(self, n: int) -> np.ndarray:
+        """n keys that merge with nothing."""
+        keys = -1 - (self.unique + np.arange(n, dtype=np.int64))
+        self.unique += n
+        return keys
+
+    def add(self, cell, b, key0, key1, first, point, lin, a_po, a_d, obj, local, nv, omega, slab) -> None:
+        if len(cell):
+            n = len(cell)
+            self.cols.append((cell, np.full(n, b, np.int64), key0, key1, first, point, lin, a_po, a_d, obj, local,
+                              nv, omega, slab))
+
+    def paths(self, view: _View, drop: np.ndarray) -> PathSet:
+        if not self.cols:
+            return PathSet.empty()
+        cols = [np.concatenate(c) for c in zip(*self.cols)]
+        keep = ~drop[cols[0]]
+        _, b, key0, key1, first, point, lin, a_po, a_d, obj, local, nv, omega, slab = (c[keep] for c in cols)
+        if not len(b):
+            return PathSet.empty()
+        ids = np.stack([b, key0, key1], axis=1)
+        _, head, inv = np.unique(ids, axis=0, return_index=True, return_inverse=True)
+        inv = inv.reshape(-1)
+        n = len(head)
+        s_po = np.bincount(inv, a_po.real, n) + 1j * np.bincount(inv, a_po.imag, n)
+        s_d = np.bincount(inv, a_d.real, n) + 1j * np.bincount(inv, a_d.imag, n)
+        w = np.full(n, np.inf)
+        np.minimum.at(w, inv, omega)
+        first, point, lin, obj, local, nv, slab = (c[head] for c in (first, point, lin, obj, local, nv, slab))
+        r_first = np.linalg.norm(first - view.eye, axis=1)
+        r_out = np.linalg.norm(point - view.eye, axis=1)
+        interior = np.where(nv == 0, 0.0, np.maximum(lin - r_first, 0.0))
+        total = r_first + interior + r_out
+        norm = SQ_DEG_SR / w
+        keep_po = np.abs(s_po) * norm >= view.floor_amp
+        keep_d = np.abs(s_d) ** 2 * norm >= view.floor_amp ** 2
+        s_po = np.where(keep_po, s_po, 0.0)
+        s_d = np.where(keep_d, s_d, 0.0)
+        ok = (keep_po | keep_d) & (total <= view.max_len)
+        kind = (np.where(keep_po, KIND_PO, 0) | np.where(keep_d, KIND_DIFFUSE, 0)
+                | np.where(slab, KIND_SLAB, 0)).astype(np.uint8)
+        bounces = (nv + 1).astype(np.int8)
+        twin = ok & keep_d & (nv >= 1)  # the reciprocal path: diffuse at the last point, then the chain back
+        sel = np.concatenate([np.nonzero(ok)[0], np.nonzero(twin)[0]])
+        n_ok = int(ok.sum())
+        f = np.concatenate([first[ok], point[twin]])
+        l_ = np.concatenate([point[ok], first[twin]])
+        amp = np.concatenate([(s_po + s_d)[ok], s_d[twin]])
+        kinds = np.concatenate([kind[ok], (kind[twin] & ~np.uint8(KIND_PO)) | np.uint8(KIND_DIFFUSE)])
+        del n_ok
+        return PathSet(transform_points(view.w2s, f), transform_points(view.w2s, l_), interior[sel], amp, obj[sel],
+                       local[sel], bounces[sel], kinds.astype(np.uint8))
+
+
+#: a footprint (or one of its two triangles) whose corner phases spread over more than this [rad]
+#: is written as terms at its vertices and edges (the exact divided-difference form of its
+#: integral), so that the phase of each term follows the frequency across the sweep and the terms
+#: of neighbouring tubes at shared corners cancel inside a surface; below it, one centroid term
+SPLIT_RAD = 0.5
+
+
+def _quad_terms(view: _View, em: _Emitter, cell, b, rays, shared: bool, cen, f_po, f_d, lin_c, curv, hu, hv, pts,
+                lin4, first4, obj, local, nv, omega, slab) -> None:
+    """Point terms of quad footprints: F_po projected and conjugated (IF sign) times the footprint's
+    phase integral. A footprint of small phase spread is one term at its centroid with the
+    parallelogram form area sinc(hu) sinc(hv) (and the curvature phase); the others are the terms
+    of `sbr_kernels.footprint_terms` (exact for a phase linear on its two triangles). The diffuse
+    part stays at the centroid. `shared`: the corners are the corner rays' own hits (rays [T, 4]
+    index them), so terms on the same corner or edge of neighbouring tubes merge."""
+    a_unit, a_d = _amplitudes(view, cen, f_po, f_d, np.zeros(len(cen)))
+    _, _, _, _, area = kern.quads(pts)
+    ltot = lin4 + np.linalg.norm(pts - view.eye, axis=2)
+    scale = np.where(area > 0, a_unit / np.where(area > 0, area, 1.0), 0.0)
+    whole, t_i, kind, vi, vj, coeff, t_p, t_l = kern.footprint_terms(pts, lin4, ltot, scale, SPLIT_RAD, view.k)
+    first_c = np.nanmean(first4, axis=1) if nv.max(initial=0) > 0 else cen
+    first_c = np.where((nv == 0)[:, None], cen, first_c)
+    mono = np.where(whole, a_unit * np.sinc(hu / np.pi) * np.sinc(hv / np.pi) * np.exp(1j * curv), 0.0)
+    em.add(cell, b, em.next_keys(len(cell)), np.zeros(len(cell), np.int64), first_c, cen, lin_c, mono, a_d, obj,
+           local, nv, omega, slab)
+    if not len(t_i):
+        return
+    r = np.arange(len(t_i))
+    is_vertex = kind == kern.TERM_VERTEX
+    is_edge = kind == kern.TERM_EDGE
+    point = np.where(is_vertex[:, None], pts[t_i, vi], 0.5 * (pts[t_i, vi] + pts[t_i, vj]))
+    point = np.where((kind == kern.TERM_CENTROID)[:, None], t_p, point)
+    lin = np.where(is_vertex, lin4[t_i, vi], 0.5 * (lin4[t_i, vi] + lin4[t_i, vj]))
+    lin = np.where(kind == kern.TERM_CENTROID, t_l, lin)
+    first = np.where(is_vertex[:, None], first4[t_i, vi], 0.5 * (first4[t_i, vi] + first4[t_i, vj]))
+    first = np.where((kind == kern.TERM_CENTROID)[:, None], first_c[t_i], first)
+    first = np.where((nv[t_i] == 0)[:, None], point, first)
+    if shared:
+        ra, rb = rays[t_i, vi], rays[t_i, vj]
+        k0 = np.where(is_vertex | is_edge, np.minimum(ra, rb), 0)
+        k1 = np.where(is_vertex | is_edge, np.maximum(ra, rb), 0)
+        own = kind == kern.TERM_CENTROID
+        k0[own] = em.next_keys(int(own.sum()))
+    else:
+        k0, k1 = em.next_keys(len(r)), np.zeros(len(r), np.int64)
+    em.add(cell[t_i], b, k0, k1, first, point, lin, coeff, np.zeros(len(r), complex), obj[t_i], local[t_i], nv[t_i],
+           omega[t_i], slab[t_i])
+
+
+def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tuple[PathSet, np.ndarray]:
+    """Trace the cells [C, 2] of `band` at refinement `level` through all bounces.
+
+    Returns the paths of the cells that did not need refining, and the cells that do."""
+    st, tab = view.settings, view.tab
+    final = level >= st.refine_levels
+    ncol = (band.n_az << level) + 1
+    corner_ij = cells[:, None, :] + _CORNERS[None]  # C 4 2
+    corner_id = corner_ij[..., 1] * ncol + corner_ij[..., 0]  # C 4
+    uniq = np.unique(corner_id)
+    dirs_s = band.directions(level, uniq % ncol, uniq // ncol)
+    omega = band.solid_angle(level, cells[:, 1])  # C
+    centre = band.directions(level, cells[:, 0] + 0.5, cells[:, 1] + 0.5)
+    p_cell = (view.rig.receiver.tx_power_w * view.tx_peak * view.rig.antenna.relative_gain(centre) * omega
+              / FOUR_PI)
+
+    # rays of bounce 1: one per corner, interaction code 0
+    key = uniq << _CODE_BITS
+    org = np.broadcast_to(view.eye, dirs_s.shape).copy()
+    dirs = dirs_s @ view.rot.T
+    length = np.zeros(len(uniq))
+    field = (view.rig.antenna.polarization(dirs_s) @ view.rot.T).astype(np.complex128)
+    first_hit = np.full((len(uniq), 3), np.nan)  # each ray's first reflection point
+    n_c = len(cells)
+    tubes = _Tubes(np.arange(n_c), np.zeros(n_c, np.int64), np.broadcast_to(view.eye, (n_c, 3)).copy(),
+                   np.full((n_c, 3), np.nan), np.zeros(n_c, np.int64))
+    refine = np.zeros(n_c, bool)
+    em = _Emitter()
+    plane_tol = st.plane_tol_wavelengths * view.lam
+    for b in range(1, st.max_bounces + 1):
+        if not len(tubes.cell):
+            break
+        prim = _cast(view, org, dirs, view.max_len - length)
+        valid, t, p, nrm, cos = kern.hits(prim, org, dirs, tab.v0, tab.normals)
+        tri = np.where(valid, prim, 0)
+        code = key & ((1 << _CODE_BITS) - 1)
+        pc = _POPCOUNT[code]
+        need = valid & ((b - pc >= 2) | (pc > 0))
+        ret = np.full(len(key), kern.RET_FREE, np.int8)
+        if need.any():
+            ret[need] = _return_classes(view, p[need], nrm[need])
+        ridx = _lookup(key, (corner_id[tubes.cell] << _CODE_BITS) | tubes.code[:, None])
+        status, cen, eu, ev, nq, area = kern.classify_tubes(
+            ridx, valid, tri, p, nrm, tab.obj, tab.mat, ret, plane_tol, math.cos(math.radians(10.0)),
+            math.cos(math.radians(45.0)))
+        if not final:
+            refine[tubes.cell[(status == kern.BOUNDARY) | (status == kern.SHAPE)]] = True
+            good = status == kern.REGULAR
+        else:
+            good = (status == kern.REGULAR) | (status == kern.SHAPE)
+        good &= ~refine[tubes.cell]
+        sel = np.nonzero(good)[0]
+        slab_t = _POPCOUNT[tubes.code] > 0
+        lin_ray = length + t
+        if len(sel):
+            r4 = ridx[sel]
+            pts = p[r4]
+            lin4 = lin_ray[r4]
+            kin = dirs[r4].sum(axis=1)
+            kin /= np.linalg.norm(kin, axis=1, keepdims=True)
+            jin = field[r4].mean(axis=1)
+            c0 = r4[:, 0]
+            lead_tri = tri[c0]
+            cen_s, f_po, f_d, lin_c, curv, hu, hv = kern.tube_fields(
+                pts, lin4, kin, jin, nq[sel], np.ones(len(sel)), tab.mat[lead_tri], tab.obj[lead_tri],
+                tab.local[lead_tri], p_cell[tubes.cell[sel]], tubes.src[sel], view.eye, tab.eps, tab.thickness,
+                tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
+            _glass_back(view, ret[c0], cen_s, f_po, f_d)
+            _quad_terms(view, em, tubes.cell[sel], b, r4, True, cen_s, f_po, f_d, lin_c, curv, hu, hv, pts, lin4,
+                        first_hit[r4], tab.obj[lead_tri], tab.local[lead_tri], tubes.nv[sel],
+                        omega[tubes.cell[sel]], slab_t[sel])
+        if final:
+            part = np.nonzero((status == kern.BOUNDARY) & ~refine[tubes.cell])[0]
+            if len(part):
+                _emit_partial(view, em, tubes, part, ridx[part], org, dirs, length, t, field, first_hit, valid, tri, p,
+                              nrm, ret, p_cell, omega, b, slab_t, band, level, cells)
+        if b == st.max_bounces or not len(sel):
+            break
+        # children: the reflected tube, and the transmitted one on a slab
+        glass = tab.slab_tri[tri[ridx[sel, 0]]]
+        parent = np.concatenate([sel, sel[glass]])
+        branch = np.concatenate([np.zeros(len(sel), np.int64), np.ones(int(glass.sum()), np.int64)])
+        src = tubes.src[parent].copy()
+        refl = branch == 0
+        cen_p = np.concatenate([cen[sel], cen[sel][glass]])
+        nq_p = np.concatenate([nq[sel], nq[sel][glass]])
+        src[refl] = _reflect_points(src[refl], cen_p[refl], nq_p[refl])
+        first = tubes.first[parent].copy()
+        starts = refl & (tubes.nv[parent] == 0)
+        first[starts] = cen_p[starts]
+        children = _Tubes(tubes.cell[parent], (tubes.code[parent] << 1) | branch, src, first,
+                          tubes.nv[parent] + refl)
+        # the rays they need: every corner of every child, spawned from the parent corner ray
+        want = np.unique(((corner_id[children.cell] << _CODE_BITS) | children.code[:, None]).ravel())
+        parent_key = ((want >> _CODE_BITS) << _CODE_BITS) | ((want & ((1 << _CODE_BITS) - 1)) >> 1)
+        pr = _lookup(key, parent_key)
+        ok = pr >= 0
+        ok[ok] = valid[pr[ok]]
+        want, pr = want[ok], pr[ok]
+        br = want & 1
+        starts_ray = (br == 0) & ((b - 1 - pc[pr]) == 0)  # a reflection with none before it
+        first_hit = np.where(starts_ray[:, None], p[pr], first_hit[pr])
+        org, dirs, length, field = kern.spawn(pr, br, org, dirs, length, field, t, p, nrm, cos, tri, tab.mat,
+                                              tab.eps, tab.thickness, tab.rms, view.k, st.offset_m)
+        key = want
+        # tubes whose field has faded stop here
+        cidx = _lookup(key, (corner_id[children.cell] << _CODE_BITS) | children.code[:, None])
+        strong = np.all(cidx >= 0, axis=1)
+        mag = np.zeros(len(cidx))
+        mag[strong] = np.abs(field[cidx[strong]]).max(axis=(1, 2))
+        tubes = children.take(np.nonzero(strong & (mag >= _MIN_FIELD))[0])
+    return em.paths(view, refine), cells[refine]
+
+
+def _glass_back(view: _View, ret_lead: np.ndarray, cen: np.ndarray, f_po: np.ndarray, f_d: np.ndarray) -> None:
+    """Glass on the way back to the radar (in place), for footprints whose return leg meets a slab."""
+    via_glass = ret_lead == kern.RET_GLASS
+    if via_glass.any():
+        g = np.nonzero(via_glass)[0]
+        vp, vd = f_po[g], f_d[g]
+        _glass_return(view, cen[g], [vp, vd])
+        f_po[g], f_d[g] = vp, vd
+
+
+#: bisection steps that place a boundary inside a finest-level tube (to 1/64 of its width)
+BISECTION_STEPS = 6
+
+
+def _emit_partial(view, em, tubes, part, r4, org, dirs, length, t, field, first_hit, valid, tri, p, nrm, ret, p_cell,
+                  omega, b, slab_t, band, level, cells) -> None:
+    """Tubes across a boundary at the finest level. Each surface X among the corner hits whose
+    corners are contiguous around the cell gets its exact lit polygon: its corners plus the two
+    points where the cell's edges leave X, found by bisection with rays traced along the tube's
+    own chain of interactions; the polygon's PO integral is exact for a piecewise-linear phase. A
+    surface on two opposite corners only gets the share of the cell's footprint on its plane of
+    the corners that hit it."""
+    tab, st = view.tab, view.settings
+    tol = st.plane_tol_wavelengths * view.lam
+    rows, leads, members = _clusters(r4, valid, tri, p, nrm, tab.obj, tab.mat, ret, tol)
+    if not len(rows):
+        return
+    sel = part[rows]
+    rays = r4[rows]
+    q, lin4, ok = kern.plane_points(rays, org, dirs, length, p[leads], nrm[leads])
+    _, _, _, _, a_full = kern.quads(q)
+    count = members.sum(axis=1)
+    runs = np.array([_contiguous_run(m) for m in members], np.int64)  # first corner of the run, -1 = none
+    ok &= a_full > 0
+    poly = ok & (runs >= 0)
+    frac = ok & (runs < 0)
+    kin_all = (dirs[rays] * members[..., None]).sum(axis=1)
+    kin_all /= np.linalg.norm(kin_all, axis=1, keepdims=True)
+    jin_all = (field[rays] * members[..., None]).sum(axis=1) / count[:, None]
+    lead_tri = tri[leads]
+    first_all = np.nanmean(np.where(members[..., None] > 0, first_hit[rays], np.nan), axis=1) \
+        if tubes.nv.max(initial=0) > 0 else None
+    if frac.any():
+        f = np.nonzero(frac)[0]
+        cen_s, f_po, f_d, lin_c, curv, hu, hv = kern.tube_fields(
+            q[f], lin4[f], kin_all[f], jin_all[f], nrm[leads[f]], count[f] / 4.0, tab.mat[lead_tri[f]],
+            tab.obj[lead_tri[f]], tab.local[lead_tri[f]], p_cell[tubes.cell[sel[f]]], tubes.src[sel[f]], view.eye,
+            tab.eps, tab.thickness, tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
+        _glass_back(view, ret[leads[f]], cen_s, f_po, f_d)
+        first4 = np.repeat((first_all[f] if first_all is not None else cen_s)[:, None, :], 4, axis=1)
+        _quad_terms(view, em, tubes.cell[sel[f]], b, rays[f], False, cen_s, f_po, f_d, lin_c, curv, hu, hv, q[f],
+                    lin4[f], first4, tab.obj[lead_tri[f]], tab.local[lead_tri[f]], tubes.nv[sel[f]],
+                    omega[tubes.cell[sel[f]]], slab_t[sel[f]])
+    if not poly.any():
+        return
+    g = np.nonzero(poly)[0]
+    start, m = runs[g], count[g].astype(np.int64)
+    # the two cell edges where X ends: (its first corner <- the corner before) and (its last -> the next)
+    ca = np.stack([start, (start + m - 1) % 4], axis=1)  # X corners
+    cb = np.stack([(start + 3) % 4, (start + m) % 4], axis=1)  # their non-X neighbours
+    cell_ij = cells[tubes.cell[sel[g]]].astype(np.float64)
+    pa = cell_ij[:, None, :] + _CORNERS[ca]  # G 2 2: grid coordinates of the X corners
+    pb = cell_ij[:, None, :] + _CORNERS[cb]
+    rays_g = rays[g]
+    lin_corner = length[rays_g] + t[rays_g]
+    xr = np.take_along_axis(rays_g, ca, axis=1)  # G 2: ray of each X corner
+    best_p = p[xr].copy()
+    best_l = length[xr] + t[xr]
+    lo = np.zeros((len(g), 2))
+    hi = np.ones((len(g), 2))
+    lead_g = leads[g]
+    code = np.repeat(tubes.code[sel[g]], 2)
+    for _ in range(BISECTION_STEPS):
+        mid = 0.5 * (lo + hi)
+        ij = pa + (pb - pa) * mid[..., None]
+        hit_p, hit_l, on = _chain_hits(view, band, level, ij.reshape(-1, 2), code, b, lead_g.repeat(2), tri, p,
+                                       nrm, tol)
+        hit_p, hit_l, on = hit_p.reshape(-1, 2, 3), hit_l.reshape(-1, 2), on.reshape(-1, 2)
+        lo = np.where(on, mid, lo)
+        hi = np.where(on, hi, mid)
+        best_p = np.where(on[..., None], hit_p, best_p)
+        best_l = np.where(on, hit_l, best_l)
+    nvert = m + 2
+    verts = np.zeros((len(g), 5, 3))
+    vlin = np.zeros((len(g), 5))
+    for r in range(len(g)):
+        verts[r, 0], vlin[r, 0] = best_p[r, 0], best_l[r, 0]
+        for j in range(m[r]):
+            c = (start[r] + j) % 4
+            verts[r, 1 + j], vlin[r, 1 + j] = p[rays_g[r, c]], lin_corner[r, c]
+        verts[r, m[r] + 1], vlin[r, m[r] + 1] = best_p[r, 1], best_l[r, 1]
+    cen_s, f_po, f_d, lin_c = kern.polygon_fields(
+        verts, nvert, vlin, a_full[g], kin_all[g], jin_all[g], nrm[lead_g], tab.mat[lead_tri[g]], tab.obj[lead_tri[g]],
+        tab.local[lead_tri[g]], p_cell[tubes.cell[sel[g]]], tubes.src[sel[g]], view.eye, tab.eps, tab.thickness,
+        tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
+    _glass_back(view, ret[lead_g], cen_s, f_po, f_d)
+    a_po, a_d = _amplitudes(view, cen_s, f_po, f_d, np.zeros(len(g)))
+    first_c = first_all[g] if first_all is not None else cen_s
+    cells_g = tubes.cell[sel[g]]
+    em.add(cells_g, b, em.next_keys(len(g)), np.zeros(len(g), np.int64), first_c, cen_s, lin_c, a_po, a_d,
+           tab.obj[lead_tri[g]], tab.local[lead_tri[g]], tubes.nv[sel[g]], omega[cells_g], slab_t[sel[g]])
+
+
+def _contiguous_run(member: np.ndarray) -> int:
+    """First corner (0..3) of the run that the member corners make around the cell, or -1 if they
+    are not one run (two opposite corners) or are all four."""
+    on = [bool(v) for v in member]
+    n = sum(on)
+    if n == 0 or n == 4:
+        return -1
+    for s in range(4):
+        if on[s] and not on[(s - 1) % 4] and all(on[(s + j) % 4] for j in range(n)):
+            return s
+    return -1
+
+
+def _chain_hits(view, band, level, ij, code, b, lead, tri, p, nrm, tol):
+    """Trace rays launched through the fractional grid points ij [N, 2] of `band` at `level` along
+    the interaction codes `code` [N] to their bounce-b hits; returns the hit points [N, 3], incident
+    lengths [N] and whether each hit lies on the surface that the ray `lead` [N] hit."""
+    tab, st = view.tab, view.settings
+    n = len(ij)
+    dirs_s = band.directions(level, ij[:, 0], ij[:, 1])
+    org = np.broadcast_to(view.eye, (n, 3)).copy()
+    dirs = dirs_s @ view.rot.T
+    length = np.zeros(n)
+    field = np.zeros((n, 3), np.complex128)
+    alive = np.arange(n)
+    out_p = np.zeros((n, 3))
+    out_l = np.zeros(n)
+    on = np.zeros(n, bool)
+    for i in range(1, b + 1):
+        if not len(alive):
+            break
+        prim = _cast(view, org, dirs, view.max_len - length)
+        v, th, hp, hn, hc = kern.hits(prim, org, dirs, tab.v0, tab.normals)
+        tr = np.where(v, prim, 0)
+        if i == b:
+            ld = lead[alive]
+            same = (v & (tab.obj[tr] == tab.obj[tri[ld]]) & (tab.mat[tr] == tab.mat[tri[ld]])
+                    & (np.einsum("ij,ij->i", hn, nrm[ld]) > math.cos(math.radians(45.0)))
+                    & (np.abs(np.einsum("ij,ij->i", hp - p[ld], nrm[ld])) <= tol))
+            out_p[alive], out_l[alive], on[alive] = hp, length + th, same
+            break
+        keep = np.nonzero(v)[0]
+        branch = (code[alive[keep]] >> (b - 1 - i)) & 1
+        alive = alive[keep]
+        org, dirs, length, field = kern.spawn(keep, branch, org, dirs, length, field, th, hp, hn, hc, tr, tab.mat,
+                                              tab.eps, tab.thickness, tab.rms, view.k, st.offset_m)
+    return out_p, out_l, on
+
+
+def _same_surface(a, b, valid, tri, p, nrm, tri_obj, tri_mat, tol) -> bool:
+    return bool(valid[a] and valid[b] and tri_obj[tri[a]] == tri_obj[tri[b]] and tri_mat[tri[a]] == tri_mat[tri[b]]
+                and float(nrm[a] @ nrm[b]) > math.cos(math.radians(45.0))
+                and abs(float((p[b] - p[a]) @ nrm[a])) <= tol)
+
+
+def _clusters(r4, valid, tri, p, nrm, tri_obj, tri_mat, ret, tol):
+    """Surfaces among the corners of boundary tubes: for every group of corners that hit one
+    surface (object, material, plane) with one return-leg class, its tube row, its leading corner
+    ray and the membership [4] of the tube's corners in it."""
+    rows, leads, members = [], [], []
+    for i, rr in enumerate(r4):
+        used = [False] * 4
+        for j in range(4):
+            a = rr[j]
+            if used[j] or a < 0 or not valid[a] or ret[a] == kern.RET_BLOCKED:
+                continue
+            mem = [0.0] * 4
+            mem[j] = 1.0
+            used[j] = True
+            for m in range(j + 1, 4):
+                c = rr[m]
+                if not used[m] and c >= 0 and ret[c] == ret[a] and _same_surface(a, c, valid, tri, p, nrm, tri_obj,
+                                                                                   tri_mat, tol):
+                    used[m] = True
+                    mem[m] = 1.0
+            rows.append(i)
+            leads.append(a)
+            members.append(mem)
+    return np.array(rows, np.int64), np.array(leads, np.int64), np.array(members, np.float64).reshape(-1, 4)
+
+
+def _children(cells: np.ndarray) -> np.ndarray:
+    """The four sub-cells of each cell [C, 2] at the next level."""
+    return (2 * cells[:, None, :] + _CORNERS[None]).reshape(-1, 2)
+
+
+# ---------------------------------------------------------------------------------------------
+def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: TraceSettings | None = None,
+                backend: "str | RayCaster | None" = None) -> PathSet:
+    """Every return the radar at `sensor_to_world` [4, 4] sees in `scene`, in its sensor frame.
+
+    `backend`: a ray caster built for this scene (reuse it across views), a backend name, or None
+    (Embree).
+    """
+    settings = settings or TraceSettings()
+    caster = resolve_caster(scene, backend)
+    pose = np.asarray(sensor_to_world, float)
+    if pose.shape != (4, 4):
+        raise RimrError(f"sensor_to_world must be 4x4, got {pose.shape}")
+    freq = sweep_centre_frequency_hz(rig)
+    lam = SPEED_OF_LIGHT_M_PER_S / freq
+    floor_w = 0.0
+    if settings.power_floor_db is not None:
+        floor_w = rig.receiver.noise_power_w(rig.chirp.sample_rate_hz) * 10.0 ** (settings.power_floor_db / 10.0)
+    view = _View(caster, _tables(scene, freq), settings, rig, np.ascontiguousarray(pose[:3, 3]),
+                 np.ascontiguousarray(pose[:3, :3]), invert_pose(pose), 2.0 * math.pi / lam, lam,
+                 2.0 * (settings.max_range_m or rig.chirp.max_range_m), math.sqrt(floor_w),
+                 10.0 ** (rig.antenna.tx_gain_dbi / 10.0), 10.0 ** (rig.antenna.rx_gain_dbi / 10.0),
+                 np.uint64(scene.speckle_seed & 0xFFFFFFFFFFFFFFFF), _threads())
+    parts = []
+    for band in fan_bands(settings):
+        cells = band.cells()
+        for level in range(settings.refine_levels + 1):
+            paths, cells = _trace_level(view, band, level, cells)
+            parts.append(paths)
+            if not len(cells):
+                break
+            cells = _children(cells)
+    if settings.edges:
+        from .edges import edge_paths
+        parts.append(edge_paths(view))
+    paths = PathSet.concat(parts)
+    log.debug("traced %d paths", len(paths))
+    return paths

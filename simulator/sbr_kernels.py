@@ -1,0 +1,539 @@
+"""Compiled kernels of the SBR-PO tracer (`simulator/sbr.py`): numba, nogil, one loop per stage.
+
+Every kernel keeps the order of its inputs, so the tracer's output does not depend on threads.
+Vectors are passed as separate float64 / complex128 columns of [N, 3] arrays; the closed forms
+(Fresnel, slab, roughness, footprint integrals, PO radiation) come from `simulator/po.py`.
+"""
+from __future__ import annotations
+
+import cmath
+import math
+
+import numpy as np
+from numba import njit
+
+from .po import (apply_te_tm, coherent_factor, fresnel_te_tm, po_radiation, simplex_phase_integral, sinc, slab_te_tm,
+                 triangle_phase_integral)
+
+#: tube status codes of `classify_tubes`
+DEAD, REGULAR, BOUNDARY, SHAPE = 0, 1, 2, 3
+#: return-leg classes of a corner hit toward the radar
+RET_BLOCKED, RET_FREE, RET_GLASS = 0, 1, 2
+
+_M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_P0, _P1, _P2, _P3, _P4 = (np.uint64(v) for v in (0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9,
+                                                   0x27D4EB2F165667C5, 0xFD7046C5EF9AB54B))
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+
+
+@njit(nogil=True, cache=True)
+def _mix(x):
+    x = (x ^ (x >> _S30)) * _M1
+    x = (x ^ (x >> _S27)) * _M2
+    return x ^ (x >> _S31)
+
+
+@njit(nogil=True, cache=True)
+def speckle_phase(seed, obj, local, c0, c1, c2):
+    """Phase [rad] in [0, 2 pi) of (seed uint64, object, local triangle, integer surface cell):
+    a 53-bit splitmix hash, the same for every antenna and view of a sample."""
+    key = seed ^ (np.uint64(obj) * _P0)
+    key ^= np.uint64(np.int64(local)) * _P1
+    key = _mix(key)
+    key ^= np.uint64(c0) * _P2
+    key ^= np.uint64(c1) * _P3
+    key ^= np.uint64(c2) * _P4
+    return np.float64(_mix(_mix(key)) >> _S11) * (2.0 * math.pi / 2.0 ** 53)
+
+
+@njit(nogil=True, cache=True)
+def hits(prim, org, dirs, v0, normals):
+    """Closest hits in float64: prim [N] (-1 = miss) -> valid [N], t [N], point [N, 3], normal facing
+    the incoming ray [N, 3], cos of incidence [N]. The distance is recomputed from the hit
+    triangle's plane (the caster traverses in float32); a ray in the plane or behind is a miss."""
+    n = prim.shape[0]
+    valid = np.zeros(n, np.bool_)
+    t = np.zeros(n)
+    p = np.zeros((n, 3))
+    nn = np.zeros((n, 3))
+    cos = np.zeros(n)
+    for i in range(n):
+        tri = prim[i]
+        if tri < 0:
+            continue
+        n0, n1, n2 = normals[tri, 0], normals[tri, 1], normals[tri, 2]
+        d0, d1, d2 = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        dn = d0 * n0 + d1 * n1 + d2 * n2
+        if dn == 0.0:
+            continue
+        ti = ((v0[tri, 0] - org[i, 0]) * n0 + (v0[tri, 1] - org[i, 1]) * n1 + (v0[tri, 2] - org[i, 2]) * n2) / dn
+        if not ti >= 0.0:
+            continue
+        if dn > 0.0:
+            n0, n1, n2 = -n0, -n1, -n2
+        valid[i] = True
+        t[i] = ti
+        p[i, 0], p[i, 1], p[i, 2] = org[i, 0] + ti * d0, org[i, 1] + ti * d1, org[i, 2] + ti * d2
+        nn[i, 0], nn[i, 1], nn[i, 2] = n0, n1, n2
+        cos[i] = abs(dn)
+    return valid, t, p, nn, cos
+
+
+@njit(nogil=True, cache=True)
+def _quad(p, ci):
+    """Centroid, edge vectors u, v (mean of opposite edges), unit normal and area of the quad of
+    corner points p[ci[0..3]] (corners in cell order 00, 10, 11, 01)."""
+    a, b, c, d = ci[0], ci[1], ci[2], ci[3]
+    cen = np.empty(3)
+    u = np.empty(3)
+    v = np.empty(3)
+    for j in range(3):
+        cen[j] = 0.25 * (p[a, j] + p[b, j] + p[c, j] + p[d, j])
+        u[j] = 0.5 * ((p[b, j] - p[a, j]) + (p[c, j] - p[d, j]))
+        v[j] = 0.5 * ((p[d, j] - p[a, j]) + (p[c, j] - p[b, j]))
+    x0 = u[1] * v[2] - u[2] * v[1]
+    x1 = u[2] * v[0] - u[0] * v[2]
+    x2 = u[0] * v[1] - u[1] * v[0]
+    area = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    nq = np.empty(3)
+    if area > 0:
+        nq[0], nq[1], nq[2] = x0 / area, x1 / area, x2 / area
+    else:
+        nq[0], nq[1], nq[2] = 0.0, 0.0, 0.0
+    return cen, u, v, nq, area
+
+
+@njit(nogil=True, cache=True)
+def classify_tubes(corner, valid, tri, p, nrm, tri_obj, tri_mat, ret_class, plane_tol, cos_tight, cos_loose):
+    """Status of every tube from its four corner hits (corner [T, 4] ray indices, -1 = no ray):
+    DEAD (all corners missed), REGULAR (one object and material, the four points on one plane within
+    plane_tol, every normal within acos(cos_tight) of the quad's, one return-leg class), SHAPE (as
+    regular but curved: off the plane or normals within acos(cos_loose) only), BOUNDARY (anything
+    else: an edge, a silhouette, a shadow line). Also the quad's centroid, edge vectors, normal
+    (facing the rays) and area."""
+    nt = corner.shape[0]
+    status = np.zeros(nt, np.int8)
+    cen = np.zeros((nt, 3))
+    eu = np.zeros((nt, 3))
+    ev = np.zeros((nt, 3))
+    nq = np.zeros((nt, 3))
+    area = np.zeros(nt)
+    for i in range(nt):
+        ci = corner[i]
+        n_hit = 0
+        for j in range(4):
+            if ci[j] >= 0 and valid[ci[j]]:
+                n_hit += 1
+        if n_hit == 0:
+            continue
+        if n_hit < 4:
+            status[i] = BOUNDARY
+            continue
+        a = ci[0]
+        same = True
+        for j in range(1, 4):
+            b = ci[j]
+            if tri_obj[tri[b]] != tri_obj[tri[a]] or tri_mat[tri[b]] != tri_mat[tri[a]] or \
+                    ret_class[b] != ret_class[a]:
+                same = False
+        if not same:
+            status[i] = BOUNDARY
+            continue
+        c, u, v, n, ar = _quad(p, ci)
+        if ar == 0.0:
+            status[i] = BOUNDARY
+            continue
+        if n[0] * nrm[a, 0] + n[1] * nrm[a, 1] + n[2] * nrm[a, 2] < 0:  # face the incoming rays
+            n[0], n[1], n[2] = -n[0], -n[1], -n[2]
+        worst_cos = 1.0
+        worst_off = 0.0
+        for j in range(4):
+            b = ci[j]
+            cs = n[0] * nrm[b, 0] + n[1] * nrm[b, 1] + n[2] * nrm[b, 2]
+            worst_cos = min(worst_cos, cs)
+            off = abs((p[b, 0] - c[0]) * n[0] + (p[b, 1] - c[1]) * n[1] + (p[b, 2] - c[2]) * n[2])
+            worst_off = max(worst_off, off)
+        for j in range(3):
+            cen[i, j], eu[i, j], ev[i, j], nq[i, j] = c[j], u[j], v[j], n[j]
+        area[i] = ar
+        if worst_cos >= cos_tight and worst_off <= plane_tol:
+            status[i] = REGULAR
+        elif worst_cos >= cos_loose:
+            status[i] = SHAPE
+        else:
+            status[i] = BOUNDARY
+    return status, cen, eu, ev, nq, area
+
+
+@njit(nogil=True, cache=True)
+def surface_coefficients(cos_i, m, eps, thickness, rms, k):
+    """(r_TE, r_TM) without roughness, coherent factor rho, (t_TE, t_TM) (0 unless a slab) of
+    material m at incidence cos_i."""
+    if thickness[m] > 0.0:
+        r_te, r_tm, t_te, t_tm = slab_te_tm(cos_i, eps[m], thickness[m], k)
+    else:
+        r_te, r_tm = fresnel_te_tm(cos_i, eps[m])
+        t_te, t_tm = 0j, 0j
+    return r_te, r_tm, coherent_factor(cos_i, k, rms[m]), t_te, t_tm
+
+
+@njit(nogil=True, cache=True)
+def _unit(x0, x1, x2):
+    m = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    return x0 / m, x1 / m, x2 / m
+
+
+@njit(nogil=True, cache=True)
+def quads(pts):
+    """Centroid [T, 3], edge vectors u, v [T, 3] (means of opposite edges), unit normal [T, 3] and
+    area [T] of the quads pts [T, 4, 3] (corners in cell order 00, 10, 11, 01)."""
+    nt = pts.shape[0]
+    cen = np.zeros((nt, 3))
+    eu = np.zeros((nt, 3))
+    ev = np.zeros((nt, 3))
+    nq = np.zeros((nt, 3))
+    area = np.zeros(nt)
+    for i in range(nt):
+        for j in range(3):
+            cen[i, j] = 0.25 * (pts[i, 0, j] + pts[i, 1, j] + pts[i, 2, j] + pts[i, 3, j])
+            eu[i, j] = 0.5 * ((pts[i, 1, j] - pts[i, 0, j]) + (pts[i, 2, j] - pts[i, 3, j]))
+            ev[i, j] = 0.5 * ((pts[i, 3, j] - pts[i, 0, j]) + (pts[i, 2, j] - pts[i, 1, j]))
+        x0 = eu[i, 1] * ev[i, 2] - eu[i, 2] * ev[i, 1]
+        x1 = eu[i, 2] * ev[i, 0] - eu[i, 0] * ev[i, 2]
+        x2 = eu[i, 0] * ev[i, 1] - eu[i, 1] * ev[i, 0]
+        a = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        area[i] = a
+        if a > 0:
+            nq[i, 0], nq[i, 1], nq[i, 2] = x0 / a, x1 / a, x2 / a
+    return cen, eu, ev, nq, area
+
+
+@njit(nogil=True, cache=True)
+def _radiate(c0, c1, c2, n0, n1, n2, k0, k1, k2, e0, e1, e2, integral, lit, a_full, p_tube, m, ob, lo, eye, eps,
+             thickness, rms, k, speckle_seed, cell_inv, diffuse_on):
+    """PO and diffuse radiated vectors of a lit planar footprint (see `tube_fields`): centroid c,
+    normal n facing the wave, incident direction kin and field e, phase integral `integral` over the
+    lit part of area `lit` of a tube footprint of area `a_full` that carries p_tube [W]."""
+    f_po = np.zeros(3, np.complex128)
+    f_d = np.zeros(3, np.complex128)
+    w0, w1, w2 = eye[0] - c0, eye[1] - c1, eye[2] - c2
+    r_out = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    w0, w1, w2 = w0 / r_out, w1 / r_out, w2 / r_out
+    cos_i = -(k0 * n0 + k1 * n1 + k2 * n2)
+    if cos_i <= 1e-6 or a_full <= 0.0:
+        return f_po, f_d
+    r_te, r_tm, rho, _, _ = surface_coefficients(cos_i, m, eps, thickness, rms, k)
+    amp = math.sqrt(p_tube / (a_full * cos_i))
+    v0, v1, v2 = po_radiation(e0, e1, e2, k0, k1, k2, n0, n1, n2, rho * r_te, rho * r_tm, w0, w1, w2)
+    g = -1j * (math.sqrt(4.0 * math.pi) * k / (4.0 * math.pi)) * integral * amp
+    f_po[0], f_po[1], f_po[2] = g * v0, g * v1, g * v2
+    if not diffuse_on or rho >= 1.0:
+        return f_po, f_d
+    kd = k0 * n0 + k1 * n1 + k2 * n2
+    x0, x1, x2 = apply_te_tm(e0, e1, e2, k0, k1, k2, n0, n1, n2, r_te, r_tm,
+                             k0 - 2 * kd * n0, k1 - 2 * kd * n1, k2 - 2 * kd * n2)
+    refl = (x0 * x0.conjugate() + x1 * x1.conjugate() + x2 * x2.conjugate()).real
+    cos_s = w0 * n0 + w1 * n1 + w2 * n2
+    if refl <= 0.0 or cos_s <= 0.0:
+        return f_po, f_d
+    # the diffuse wave keeps the reflected polarisation, made transverse to the way out
+    xs = x0 * w0 + x1 * w1 + x2 * w2
+    x0, x1, x2 = x0 - xs * w0, x1 - xs * w1, x2 - xs * w2
+    xm = math.sqrt((x0 * x0.conjugate() + x1 * x1.conjugate() + x2 * x2.conjugate()).real)
+    if xm <= 0.0:
+        return f_po, f_d
+    p_d = p_tube * (lit / a_full) * refl * (1.0 - rho * rho)
+    ph = speckle_phase(speckle_seed, ob, lo, np.int64(math.floor(c0 * cell_inv + 0.5)),
+                       np.int64(math.floor(c1 * cell_inv + 0.5)), np.int64(math.floor(c2 * cell_inv + 0.5)))
+    sd = math.sqrt(4.0 * p_d * cos_s) * complex(math.cos(ph), math.sin(ph)) / xm
+    f_d[0], f_d[1], f_d[2] = sd * x0, sd * x1, sd * x2
+    return f_po, f_d
+
+
+@njit(nogil=True, cache=True)
+def _reference_length(verts, lin, nv, c0, c1, c2, src):
+    """Incident path length at the centroid c of a footprint from its vertices' lengths: their mean,
+    corrected by the image source's own mean-minus-centroid (exact for flat reflections)."""
+    lin_mean = 0.0
+    dimg = 0.0
+    for j in range(nv):
+        lin_mean += lin[j] / nv
+        s0, s1, s2 = verts[j, 0] - src[0], verts[j, 1] - src[1], verts[j, 2] - src[2]
+        dimg += math.sqrt(s0 * s0 + s1 * s1 + s2 * s2) / nv
+    s0, s1, s2 = c0 - src[0], c1 - src[1], c2 - src[2]
+    return lin_mean - (dimg - math.sqrt(s0 * s0 + s1 * s1 + s2 * s2))
+
+
+@njit(nogil=True, cache=True)
+def tube_fields(pts, lin, kin, jin, nq, fraction, mat, obj, loc, p_tube, src, eye, eps, thickness, rms, k,
+                speckle_seed, cell_inv, diffuse_on):
+    """Radiated amplitude vectors toward the radar of T quad footprints.
+
+    Footprint i is the planar quad pts[i] (corners in cell order 00, 10, 11, 01) with unit normal
+    nq[i] facing the incoming wave, lit by a tube of power p_tube[i] [W] arriving along kin[i] with
+    the mean field vector jin[i] (relative to the launch field; carries every earlier interaction),
+    incident path lengths lin[i] at the corners and image source src[i]; `fraction` of it is lit.
+    Returns, per footprint, its centroid and:
+    - F_po = sqrt(P / A_perp) s for a phase integral equal to the lit area: s = sqrt(4 pi)
+      (-j k / 4 pi) V I is the footprint's RCS amplitude vector (`po.po_radiation`, with the
+      coherent roughness factor on the reflection); the integral of a parallelogram with a linear
+      phase is the area times sinc(a) sinc(b), a and b (returned) half the two-way phase changes
+      (IF sign) across its edge vectors u and v;
+    - F_d = sqrt(4 P_d cos_s) e_d exp(j phi): a Lambertian part of power P_d = P |E_r|^2 (1 - rho^2),
+      polarised as the reflected wave (made transverse), with the hashed speckle phase phi;
+    the received amplitude of either is (e_rx . F) sqrt(G_r) lambda / (4 pi R_out);
+    - the incident path length at the centroid (`_reference_length`), and the curvature phase (IF
+      sign): the mean over the footprint of the path's quadratic part, a third of the corners'.
+    Rows are independent (thread-safe, order-preserving)."""
+    nt = pts.shape[0]
+    cen, eu, ev, _, area = quads(pts)
+    f_po = np.zeros((nt, 3), np.complex128)
+    f_d = np.zeros((nt, 3), np.complex128)
+    lin_c = np.zeros(nt)
+    curv = np.zeros(nt)
+    half_u = np.zeros(nt)
+    half_v = np.zeros(nt)
+    ltot = np.empty(4)
+    for i in range(nt):
+        c0, c1, c2 = cen[i, 0], cen[i, 1], cen[i, 2]
+        for j in range(4):
+            q0, q1, q2 = pts[i, j, 0] - eye[0], pts[i, j, 1] - eye[1], pts[i, j, 2] - eye[2]
+            ltot[j] = lin[i, j] + math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        lc = _reference_length(pts[i], lin[i], 4, c0, c1, c2, src[i])
+        w0, w1, w2 = eye[0] - c0, eye[1] - c1, eye[2] - c2
+        lin_c[i] = lc
+        curv[i] = k * (0.25 * (ltot[0] + ltot[1] + ltot[2] + ltot[3]) - (lc + math.sqrt(w0 * w0 + w1 * w1 + w2 * w2))) / 3.0
+        half_u[i] = k * 0.25 * ((ltot[1] - ltot[0]) + (ltot[2] - ltot[3]))
+        half_v[i] = k * 0.25 * ((ltot[3] - ltot[0]) + (ltot[2] - ltot[1]))
+        lit = area[i] * fraction[i]
+        fp, fd = _radiate(c0, c1, c2, nq[i, 0], nq[i, 1], nq[i, 2], kin[i, 0], kin[i, 1], kin[i, 2], jin[i, 0],
+                          jin[i, 1], jin[i, 2], complex(lit), lit, area[i], p_tube[i], mat[i],
+                          obj[i], loc[i], eye, eps, thickness, rms, k, speckle_seed, cell_inv, diffuse_on)
+        f_po[i] = fp
+        f_d[i] = fd
+    return cen, f_po, f_d, lin_c, curv, half_u, half_v
+
+
+@njit(nogil=True, cache=True)
+def polygon_fields(verts, nvert, lin, a_full, kin, jin, nq, mat, obj, loc, p_tube, src, eye, eps, thickness, rms, k,
+                   speckle_seed, cell_inv, diffuse_on):
+    """As `tube_fields` for the lit part of a tube's footprint: a convex polygon verts[i, :nvert[i]]
+    (3 to 5 vertices in order) with incident lengths lin[i] at its vertices, cut from a footprint of
+    area a_full[i]. The phase integral is exact for a phase linear on each triangle of the fan from
+    vertex 0 (`po.triangle_phase_integral`), relative to the polygon's centroid."""
+    nt = verts.shape[0]
+    cen = np.zeros((nt, 3))
+    f_po = np.zeros((nt, 3), np.complex128)
+    f_d = np.zeros((nt, 3), np.complex128)
+    lin_c = np.zeros(nt)
+    ltot = np.empty(5)
+    for i in range(nt):
+        nv = nvert[i]
+        # centroid by area over the fan
+        tot = 0.0
+        c0 = c1 = c2 = 0.0
+        for j in range(1, nv - 1):
+            a0, a1, a2 = verts[i, j, 0] - verts[i, 0, 0], verts[i, j, 1] - verts[i, 0, 1], verts[i, j, 2] - verts[i, 0, 2]
+            b0, b1, b2 = (verts[i, j + 1, 0] - verts[i, 0, 0], verts[i, j + 1, 1] - verts[i, 0, 1],
+                          verts[i, j + 1, 2] - verts[i, 0, 2])
+            x0, x1, x2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+            at = 0.5 * math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            tot += at
+            c0 += at * (verts[i, 0, 0] + verts[i, j, 0] + verts[i, j + 1, 0]) / 3.0
+            c1 += at * (verts[i, 0, 1] + verts[i, j, 1] + verts[i, j + 1, 1]) / 3.0
+            c2 += at * (verts[i, 0, 2] + verts[i, j, 2] + verts[i, j + 1, 2]) / 3.0
+        if tot <= 0.0:
+            continue
+        c0, c1, c2 = c0 / tot, c1 / tot, c2 / tot
+        cen[i, 0], cen[i, 1], cen[i, 2] = c0, c1, c2
+        for j in range(nv):
+            q0, q1, q2 = verts[i, j, 0] - eye[0], verts[i, j, 1] - eye[1], verts[i, j, 2] - eye[2]
+            ltot[j] = lin[i, j] + math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        lc = _reference_length(verts[i], lin[i], nv, c0, c1, c2, src[i])
+        w0, w1, w2 = eye[0] - c0, eye[1] - c1, eye[2] - c2
+        lref = lc + math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        lin_c[i] = lc
+        integral = 0j
+        for j in range(1, nv - 1):
+            a0, a1, a2 = verts[i, j, 0] - verts[i, 0, 0], verts[i, j, 1] - verts[i, 0, 1], verts[i, j, 2] - verts[i, 0, 2]
+            b0, b1, b2 = (verts[i, j + 1, 0] - verts[i, 0, 0], verts[i, j + 1, 1] - verts[i, 0, 1],
+                          verts[i, j + 1, 2] - verts[i, 0, 2])
+            x0, x1, x2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+            at = 0.5 * math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            integral += triangle_phase_integral(at, k * (ltot[0] - lref), k * (ltot[j] - lref), k * (ltot[j + 1] - lref))
+        # the IF sign of a path phase is exp(+j k L); the PO kernel works in the physical sign
+        fp, fd = _radiate(c0, c1, c2, nq[i, 0], nq[i, 1], nq[i, 2], kin[i, 0], kin[i, 1], kin[i, 2], jin[i, 0],
+                          jin[i, 1], jin[i, 2], integral.conjugate(), tot, a_full[i], p_tube[i], mat[i], obj[i],
+                          loc[i], eye, eps, thickness, rms, k, speckle_seed, cell_inv, diffuse_on)
+        f_po[i] = fp
+        f_d[i] = fd
+    return cen, f_po, f_d, lin_c
+
+
+@njit(nogil=True, cache=True)
+def spawn(parent, branch, org, dirs, L, J, t, p, nrm, cos, tri, tri_mat, eps, thickness, rms, k, off):
+    """Rays of the next bounce: for each (parent ray, branch) the reflected (branch 0) or, on a slab,
+    the transmitted (branch 1) continuation: origin just off the surface, direction, unfolded length
+    and field after the interaction's TE / TM coefficients (times the coherent factor for a
+    reflection)."""
+    n = parent.shape[0]
+    o2 = np.empty((n, 3))
+    d2 = np.empty((n, 3))
+    l2 = np.empty(n)
+    j2 = np.empty((n, 3), np.complex128)
+    for r in range(n):
+        i = parent[r]
+        d0, d1, dd2 = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        n0, n1, n2 = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        m = tri_mat[tri[i]]
+        r_te, r_tm, rho, t_te, t_tm = surface_coefficients(cos[i], m, eps, thickness, rms, k)
+        l2[r] = L[i] + t[i]
+        if branch[r] == 0:
+            kd = d0 * n0 + d1 * n1 + dd2 * n2
+            e0, e1, e2 = d0 - 2 * kd * n0, d1 - 2 * kd * n1, dd2 - 2 * kd * n2
+            mm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            e0, e1, e2 = e0 / mm, e1 / mm, e2 / mm
+            x0, x1, x2 = apply_te_tm(J[i, 0], J[i, 1], J[i, 2], d0, d1, dd2, n0, n1, n2, rho * r_te, rho * r_tm,
+                                     e0, e1, e2)
+            s = off
+        else:
+            e0, e1, e2 = d0, d1, dd2
+            x0, x1, x2 = apply_te_tm(J[i, 0], J[i, 1], J[i, 2], d0, d1, dd2, n0, n1, n2, t_te, t_tm, d0, d1, dd2)
+            s = -off
+        o2[r, 0], o2[r, 1], o2[r, 2] = p[i, 0] + s * n0, p[i, 1] + s * n1, p[i, 2] + s * n2
+        d2[r, 0], d2[r, 1], d2[r, 2] = e0, e1, e2
+        j2[r, 0], j2[r, 1], j2[r, 2] = x0, x1, x2
+    return o2, d2, l2, j2
+
+
+@njit(nogil=True, cache=True)
+def plane_points(corner, org, dirs, L, pt, nr):
+    """For each tube (corner [T, 4]) the four corner rays (origin, direction, length so far)
+    intersected with the plane through pt[T] with normal nr[T]: points [T, 4, 3], incident lengths
+    [T, 4] and ok [T] (False where a ray is parallel to the plane or the plane is behind it)."""
+    nt = corner.shape[0]
+    q = np.zeros((nt, 4, 3))
+    lin = np.zeros((nt, 4))
+    ok = np.ones(nt, np.bool_)
+    for i in range(nt):
+        for j in range(4):
+            b = corner[i, j]
+            dn = dirs[b, 0] * nr[i, 0] + dirs[b, 1] * nr[i, 1] + dirs[b, 2] * nr[i, 2]
+            if abs(dn) < 1e-9:
+                ok[i] = False
+                break
+            tt = ((pt[i, 0] - org[b, 0]) * nr[i, 0] + (pt[i, 1] - org[b, 1]) * nr[i, 1]
+                  + (pt[i, 2] - org[b, 2]) * nr[i, 2]) / dn
+            if tt < 0:
+                ok[i] = False
+                break
+            for x in range(3):
+                q[i, j, x] = org[b, x] + tt * dirs[b, x]
+            lin[i, j] = L[b] + tt
+    return q, lin, ok
+
+
+#: term kinds of `footprint_terms`
+TERM_VERTEX, TERM_EDGE, TERM_CENTROID = 0, 1, 2
+
+
+@njit(nogil=True, cache=True)
+def _tri_terms(out_t, out_kind, out_i, out_j, out_c, out_p, out_l, n, tube, scale, pts, lin, ph, a, b, c, area,
+               split, k):
+    """Append the terms of the phase integral over triangle (a, b, c) of a footprint (vertex phases
+    ph, area): 2 A exp(j ph_a) E2 = -2 A g[ph_a, ph_b, ph_c], g = exp(j x), written in a stable
+    divided-difference form: three vertex terms when every pair of phases is more than `split`
+    apart; two vertex terms and one at the middle of the close pair's edge when one pair is
+    close; one term at the centroid otherwise. Coefficients multiply exp(j k L) of each term's own
+    path (the IF synthesis supplies it), times `scale`."""
+    idx = (a, b, c)
+    # order the vertices by phase
+    v0, v1, v2 = a, b, c
+    if ph[v0] > ph[v1]:
+        v0, v1 = v1, v0
+    if ph[v1] > ph[v2]:
+        v1, v2 = v2, v1
+    if ph[v0] > ph[v1]:
+        v0, v1 = v1, v0
+    g01, g12 = ph[v1] - ph[v0], ph[v2] - ph[v1]
+    f = -2.0 * area * scale
+    if g01 > split and g12 > split:
+        for r in range(3):
+            va = idx[r]
+            vb, vc = idx[(r + 1) % 3], idx[(r + 2) % 3]
+            out_t[n], out_kind[n], out_i[n], out_j[n] = tube, TERM_VERTEX, va, va
+            out_c[n] = f / ((ph[va] - ph[vb]) * (ph[va] - ph[vc]))
+            n += 1
+        return n
+    if g01 + g12 <= split:
+        # one term at the centroid with the triangle's exact integral
+        cx = (pts[a, 0] + pts[b, 0] + pts[c, 0]) / 3.0
+        cy = (pts[a, 1] + pts[b, 1] + pts[c, 1]) / 3.0
+        cz = (pts[a, 2] + pts[b, 2] + pts[c, 2]) / 3.0
+        out_t[n], out_kind[n], out_i[n], out_j[n] = tube, TERM_CENTROID, a, a
+        out_p[n, 0], out_p[n, 1], out_p[n, 2] = cx, cy, cz
+        out_l[n] = (lin[a] + lin[b] + lin[c]) / 3.0
+        ph_c = (ph[a] + ph[b] + ph[c]) / 3.0
+        out_c[n] = 2.0 * area * scale * cmath.exp(1j * (ph[a] - ph_c)) * simplex_phase_integral(ph[b] - ph[a],
+                                                                                               ph[c] - ph[a])
+        n += 1
+        return n
+    # one close pair (p, q) and a far vertex r: g[p, q, r] = (g[q, r] - g[p, q]) / (ph_r - ph_p), with
+    # p, r the farthest pair; g[q, r] in vertex form, g[p, q] = j exp(j mean) sinc(gap / 2) at the edge
+    if g01 <= split:
+        p, q, r = v0, v1, v2
+    else:
+        p, q, r = v2, v1, v0
+    den = ph[r] - ph[p]
+    dqr = ph[q] - ph[r]
+    out_t[n], out_kind[n], out_i[n], out_j[n] = tube, TERM_VERTEX, q, q
+    out_c[n] = f / (dqr * den)
+    n += 1
+    out_t[n], out_kind[n], out_i[n], out_j[n] = tube, TERM_VERTEX, r, r
+    out_c[n] = -f / (dqr * den)
+    n += 1
+    out_t[n], out_kind[n], out_i[n], out_j[n] = tube, TERM_EDGE, min(p, q), max(p, q)
+    out_c[n] = -f * 1j * sinc(0.5 * (ph[p] - ph[q])) / den
+    n += 1
+    return n
+
+
+@njit(nogil=True, cache=True)
+def footprint_terms(pts, lin, ltot, scale, split, k):
+    """The phase integral of each quad footprint pts [T, 4, 3] (incident lengths lin [T, 4], total
+    two-way path lengths ltot [T, 4] at the corners) as point terms, for a phase that is linear on
+    each of the triangles (0, 1, 2) and (0, 2, 3) and exact at the corners. A footprint whose
+    corner phases all lie within `split` is one centroid term of the parallelogram form (flagged
+    -1 in the returned tube index: the caller keeps its own centroid term); the others are the
+    terms of `_tri_terms`. Returns (tube, kind, i, j, coefficient, point, lin) of every term, the
+    coefficients times scale[tube]."""
+    nt = pts.shape[0]
+    cap = 6 * nt
+    out_t = np.empty(cap, np.int64)
+    out_kind = np.empty(cap, np.int8)
+    out_i = np.empty(cap, np.int64)
+    out_j = np.empty(cap, np.int64)
+    out_c = np.empty(cap, np.complex128)
+    out_p = np.zeros((cap, 3))
+    out_l = np.zeros(cap)
+    whole = np.zeros(nt, np.bool_)
+    ph = np.empty(4)
+    n = 0
+    for i in range(nt):
+        lo = 1e300
+        hi = -1e300
+        for j in range(4):
+            ph[j] = k * (ltot[i, j] - ltot[i, 0])
+            lo = min(lo, ph[j])
+            hi = max(hi, ph[j])
+        if hi - lo <= split:
+            whole[i] = True
+            continue
+        for (a, b, c) in ((0, 1, 2), (0, 2, 3)):
+            e0, e1, e2 = pts[i, b, 0] - pts[i, a, 0], pts[i, b, 1] - pts[i, a, 1], pts[i, b, 2] - pts[i, a, 2]
+            f0, f1, f2 = pts[i, c, 0] - pts[i, a, 0], pts[i, c, 1] - pts[i, a, 1], pts[i, c, 2] - pts[i, a, 2]
+            x0, x1, x2 = e1 * f2 - e2 * f1, e2 * f0 - e0 * f2, e0 * f1 - e1 * f0
+            area = 0.5 * math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            n = _tri_terms(out_t, out_kind, out_i, out_j, out_c, out_p, out_l, n, i, scale[i], pts[i], lin[i], ph,
+                           a, b, c, area, split, k)
+    return whole, out_t[:n], out_kind[:n], out_i[:n], out_j[:n], out_c[:n], out_p[:n], out_l[:n]
