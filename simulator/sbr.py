@@ -48,7 +48,7 @@ from .backends import RayCaster, resolve_caster
 from .constants import SPEED_OF_LIGHT_M_PER_S
 from .errors import RimrError
 from .geometry import invert_pose, transform_points
-from .paths import KIND_DIFFUSE, KIND_PO, KIND_SLAB, PathSet
+from .paths import KIND_DIFFUSE, KIND_PO, KIND_SLAB, PathSet, compact, prune
 from .rig import Rig
 from .scene import Scene
 from . import sbr_kernels as kern
@@ -63,6 +63,9 @@ _CODE_BITS = 12
 _CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.int64)
 #: tubes whose field has fallen below this (relative to the launch field) stop bouncing
 _MIN_FIELD = 1e-3
+#: terms weaker than this re the noise power per sample, normalised to one square degree of tubes,
+#: are not kept before merging (far below anything `prune_db` keeps)
+EARLY_FLOOR_DB = -100.0
 #: rays per casting job on the tracer's threads
 _CAST_BLOCK = 16384
 
@@ -79,11 +82,17 @@ class TraceSettings:
     near_el_deg: float = -25.0
     near_step_factor: int = 3  #: pitch multiplier below near_el_deg
     max_bounces: int = 3  #: scattering points per path (1 = direct returns only)
-    refine_levels: int = 3  #: times a tube across a boundary is split into four
-    plane_tol_wavelengths: float = 1.0 / 32.0  #: how far a corner may leave its tube's plane
+    refine_levels: int = 2  #: at most this many times a tube is split into four
+    #: a tube across a boundary is split while its footprint is wider than this [m]; then the
+    #: boundary is placed inside it by bisection
+    refine_size_m: float = 0.01
+    plane_tol_wavelengths: float = 1.0 / 64.0  #: how far the surface may leave its tube's plane
     diffuse: bool = True  #: diffuse scattering of rough surfaces
     edges: bool = True  #: first-order edge diffraction of conductor edges
-    power_floor_db: float | None = -60.0  #: drop returns below this, re noise power / sample, per deg^2
+    #: after merging, the weakest paths are dropped while together they carry at most this power,
+    #: re the noise power per sample [dB] (-40: the largest error in a cube cell is then about 10 dB
+    #: under the cube's noise floor); None keeps every path
+    prune_db: float | None = -40.0
     max_range_m: float | None = None  #: None = the chirp's unambiguous range
     speckle_cell_m: float = 0.005  #: surface cell that shares one speckle phase [m]
     offset_m: float = 1e-4  #: ray origins leave surfaces by this along the normal [m]
@@ -108,6 +117,8 @@ class TraceSettings:
             raise RimrError(f"trace.near_step_factor must be an integer in 1..8, got {self.near_step_factor!r}")
         if not 0 < self.plane_tol_wavelengths <= 1:
             raise RimrError(f"trace.plane_tol_wavelengths must be in (0, 1], got {self.plane_tol_wavelengths!r}")
+        if not (math.isfinite(self.refine_size_m) and self.refine_size_m > 0):
+            raise RimrError(f"trace.refine_size_m must be positive, got {self.refine_size_m!r}")
         if self.speckle_cell_m <= 0 or self.offset_m <= 0:
             raise RimrError("trace.speckle_cell_m and trace.offset_m must be positive")
 
@@ -119,9 +130,9 @@ class TraceSettings:
 #: presets: the same finest tube (about 0.03 deg) at every preset; draft and high differ in the
 #: coarse grid, which sets how finely curved surfaces and small features are resolved
 TRACE_PRESETS = {
-    "draft": TraceSettings(angular_step_deg=0.5, max_bounces=2, refine_levels=4),
+    "draft": TraceSettings(angular_step_deg=0.5, max_bounces=2, refine_levels=3),
     "default": TraceSettings(),
-    "high": TraceSettings(angular_step_deg=0.1, max_bounces=4, refine_levels=2),
+    "high": TraceSettings(angular_step_deg=0.1, max_bounces=4, refine_levels=1),
 }
 
 
@@ -380,116 +391,112 @@ def _reflect_points(src: np.ndarray, cen: np.ndarray, nq: np.ndarray) -> np.ndar
 
 
 class _Emitter:
-    """The point terms of one level. They are kept apart by cell until the level's refinement is
-    known (a cell refined at a later bounce drops its terms); then terms that sit on one ray-grid
-    point at one bounce (a corner ray, or the middle of an edge between two corner rays) are summed
-    into one path: inside a smooth surface the edge terms of neighbouring tubes cancel there."""
+    """The point terms of one level, kept apart by cell until the level's refinement is known: a
+    cell refined at a later bounce drops every term it made. Terms that the radar cannot tell
+    apart are merged afterwards (`paths.compact`)."""
 
     def __init__(self) -> None:
         self.cols: list[tuple] = []
-        self.unique = 0
 
-    def next_keys(self, n: int) -> np.ndarray:
-        """n keys that merge with nothing."""
-        keys = -1 - (self.unique + np.arange(n, dtype=np.int64))
-        self.unique += n
-        return keys
-
-    def add(self, cell, b, key0, key1, first, point, lin, a_po, a_d, obj, local, nv, omega, slab) -> None:
+    def add(self, cell, b, first, point, lin, a_po, a_d, obj, local, nv, omega, slab) -> None:
         if len(cell):
-            n = len(cell)
-            self.cols.append((cell, np.full(n, b, np.int64), key0, key1, first, point, lin, a_po, a_d, obj, local,
-                              nv, omega, slab))
+            self.cols.append((cell, first, point, lin, a_po, a_d, obj, local, nv, omega, slab))
 
     def paths(self, view: _View, drop: np.ndarray) -> PathSet:
         if not self.cols:
             return PathSet.empty()
         cols = [np.concatenate(c) for c in zip(*self.cols)]
         keep = ~drop[cols[0]]
-        _, b, key0, key1, first, point, lin, a_po, a_d, obj, local, nv, omega, slab = (c[keep] for c in cols)
-        if not len(b):
-            return PathSet.empty()
-        ids = np.stack([b, key0, key1], axis=1)
-        _, head, inv = np.unique(ids, axis=0, return_index=True, return_inverse=True)
-        inv = inv.reshape(-1)
-        n = len(head)
-        s_po = np.bincount(inv, a_po.real, n) + 1j * np.bincount(inv, a_po.imag, n)
-        s_d = np.bincount(inv, a_d.real, n) + 1j * np.bincount(inv, a_d.imag, n)
-        w = np.full(n, np.inf)
-        np.minimum.at(w, inv, omega)
-        first, point, lin, obj, local, nv, slab = (c[head] for c in (first, point, lin, obj, local, nv, slab))
+        _, first, point, lin, a_po, a_d, obj, local, nv, omega, slab = (c[keep] for c in cols)
         r_first = np.linalg.norm(first - view.eye, axis=1)
         r_out = np.linalg.norm(point - view.eye, axis=1)
         interior = np.where(nv == 0, 0.0, np.maximum(lin - r_first, 0.0))
         total = r_first + interior + r_out
-        norm = SQ_DEG_SR / w
-        keep_po = np.abs(s_po) * norm >= view.floor_amp
-        keep_d = np.abs(s_d) ** 2 * norm >= view.floor_amp ** 2
-        s_po = np.where(keep_po, s_po, 0.0)
-        s_d = np.where(keep_d, s_d, 0.0)
-        ok = (keep_po | keep_d) & (total <= view.max_len)
-        kind = (np.where(keep_po, KIND_PO, 0) | np.where(keep_d, KIND_DIFFUSE, 0)
-                | np.where(slab, KIND_SLAB, 0)).astype(np.uint8)
+        norm = SQ_DEG_SR / omega
+        inside = total <= view.max_len
+        po = inside & (np.abs(a_po) * norm >= view.floor_amp)
+        dif = inside & (np.abs(a_d) ** 2 * norm >= view.floor_amp ** 2)
+        slab_bit = np.where(slab, KIND_SLAB, 0).astype(np.uint8)
         bounces = (nv + 1).astype(np.int8)
-        twin = ok & keep_d & (nv >= 1)  # the reciprocal path: diffuse at the last point, then the chain back
-        sel = np.concatenate([np.nonzero(ok)[0], np.nonzero(twin)[0]])
-        n_ok = int(ok.sum())
-        f = np.concatenate([first[ok], point[twin]])
-        l_ = np.concatenate([point[ok], first[twin]])
-        amp = np.concatenate([(s_po + s_d)[ok], s_d[twin]])
-        kinds = np.concatenate([kind[ok], (kind[twin] & ~np.uint8(KIND_PO)) | np.uint8(KIND_DIFFUSE)])
-        del n_ok
-        return PathSet(transform_points(view.w2s, f), transform_points(view.w2s, l_), interior[sel], amp, obj[sel],
-                       local[sel], bounces[sel], kinds.astype(np.uint8))
+        twin = dif & (nv >= 1)  # the reciprocal path: diffuse at the last point, then the chain back
+        rows = [np.nonzero(po)[0], np.nonzero(dif)[0], np.nonzero(twin)[0]]
+        f = np.concatenate([first[rows[0]], first[rows[1]], point[rows[2]]])
+        last = np.concatenate([point[rows[0]], point[rows[1]], first[rows[2]]])
+        amp = np.concatenate([a_po[rows[0]], a_d[rows[1]], a_d[rows[2]]])
+        kind = np.concatenate([KIND_PO | slab_bit[rows[0]], KIND_DIFFUSE | slab_bit[rows[1]],
+                               KIND_DIFFUSE | slab_bit[rows[2]]]).astype(np.uint8)
+        idx = np.concatenate(rows)
+        return PathSet(transform_points(view.w2s, f), transform_points(view.w2s, last), interior[idx], amp, obj[idx],
+                       local[idx], bounces[idx], kind)
 
 
-#: a footprint (or one of its two triangles) whose corner phases spread over more than this [rad]
-#: is written as terms at its vertices and edges (the exact divided-difference form of its
-#: integral), so that the phase of each term follows the frequency across the sweep and the terms
-#: of neighbouring tubes at shared corners cancel inside a surface; below it, one centroid term
-SPLIT_RAD = 0.5
+#: a footprint whose corner phases spread over more than this [rad] is written as terms at its
+#: (sub-cells') vertices and edges, the exact divided-difference form of its integral, so that each
+#: term's phase follows the frequency across the sweep (inside a surface the terms of neighbours
+#: cancel, and `paths.compact` merges them); otherwise as one term at its centroid
+SPLIT_RAD = 1.5
+#: sub-cells per footprint edge are chosen so that the path's quadratic part across one stays below
+QUADRATIC_RAD = 0.1
+#: inner corners are left out only where all four tubes' phases spread over more than this: far
+#: from any stationary point, where the path is close to linear over them
+INNER_SPREAD_RAD = 4.0 * math.pi
+MAX_SUBCELLS = 4
 
 
-def _quad_terms(view: _View, em: _Emitter, cell, b, rays, shared: bool, cen, f_po, f_d, lin_c, curv, hu, hv, pts,
-                lin4, first4, obj, local, nv, omega, slab) -> None:
+def _quad_terms(view: _View, em: _Emitter, cell, b, cen, f_po, f_d, pts, lin4, first4, src, obj, local, nv,
+                omega, slab, inner=None, nrm4=None, nq=None) -> None:
     """Point terms of quad footprints: F_po projected and conjugated (IF sign) times the footprint's
-    phase integral. A footprint of small phase spread is one term at its centroid with the
-    parallelogram form area sinc(hu) sinc(hv) (and the curvature phase); the others are the terms
-    of `sbr_kernels.footprint_terms` (exact for a phase linear on its two triangles). The diffuse
-    part stays at the centroid. `shared`: the corners are the corner rays' own hits (rays [T, 4]
-    index them), so terms on the same corner or edge of neighbouring tubes merge."""
+    phase integral (`sbr_kernels.subcell_terms`: sub-cells that follow the path's curvature; one
+    centroid term for a small phase spread, else vertex and edge terms whose phases follow the
+    frequency, and which cancel between neighbours inside a surface), and the diffuse part at the
+    centroid."""
     a_unit, a_d = _amplitudes(view, cen, f_po, f_d, np.zeros(len(cen)))
     _, _, _, _, area = kern.quads(pts)
-    ltot = lin4 + np.linalg.norm(pts - view.eye, axis=2)
     scale = np.where(area > 0, a_unit / np.where(area > 0, area, 1.0), 0.0)
-    whole, t_i, kind, vi, vj, coeff, t_p, t_l = kern.footprint_terms(pts, lin4, ltot, scale, SPLIT_RAD, view.k)
-    first_c = np.nanmean(first4, axis=1) if nv.max(initial=0) > 0 else cen
-    first_c = np.where((nv == 0)[:, None], cen, first_c)
-    mono = np.where(whole, a_unit * np.sinc(hu / np.pi) * np.sinc(hv / np.pi) * np.exp(1j * curv), 0.0)
-    em.add(cell, b, em.next_keys(len(cell)), np.zeros(len(cell), np.int64), first_c, cen, lin_c, mono, a_d, obj,
-           local, nv, omega, slab)
-    if not len(t_i):
-        return
-    r = np.arange(len(t_i))
-    is_vertex = kind == kern.TERM_VERTEX
-    is_edge = kind == kern.TERM_EDGE
-    point = np.where(is_vertex[:, None], pts[t_i, vi], 0.5 * (pts[t_i, vi] + pts[t_i, vj]))
-    point = np.where((kind == kern.TERM_CENTROID)[:, None], t_p, point)
-    lin = np.where(is_vertex, lin4[t_i, vi], 0.5 * (lin4[t_i, vi] + lin4[t_i, vj]))
-    lin = np.where(kind == kern.TERM_CENTROID, t_l, lin)
-    first = np.where(is_vertex[:, None], first4[t_i, vi], 0.5 * (first4[t_i, vi] + first4[t_i, vj]))
-    first = np.where((kind == kern.TERM_CENTROID)[:, None], first_c[t_i], first)
-    first = np.where((nv[t_i] == 0)[:, None], point, first)
-    if shared:
-        ra, rb = rays[t_i, vi], rays[t_i, vj]
-        k0 = np.where(is_vertex | is_edge, np.minimum(ra, rb), 0)
-        k1 = np.where(is_vertex | is_edge, np.maximum(ra, rb), 0)
-        own = kind == kern.TERM_CENTROID
-        k0[own] = em.next_keys(int(own.sum()))
+    ltot = lin4 + np.linalg.norm(pts - view.eye, axis=2)
+    off = (lin4 - np.linalg.norm(pts - src[:, None, :], axis=2)).mean(axis=1)
+    ltot_c = np.linalg.norm(cen - src, axis=1) + off + np.linalg.norm(cen - view.eye, axis=1)
+    if nq is None:
+        ba = bb = np.zeros(len(pts))
+        nq = np.zeros((len(pts), 3))
     else:
-        k0, k1 = em.next_keys(len(r)), np.zeros(len(r), np.int64)
-    em.add(cell[t_i], b, k0, k1, first, point, lin, coeff, np.zeros(len(r), complex), obj[t_i], local[t_i], nv[t_i],
-           omega[t_i], slab[t_i])
+        ba, bb = kern.bulge(pts, nrm4, nq)
+    w_out = view.eye - cen
+    w_out /= np.linalg.norm(w_out, axis=1, keepdims=True)
+    k_in = cen - src
+    k_in /= np.linalg.norm(k_in, axis=1, keepdims=True)
+    lift = np.abs(0.25 * (ba + bb)) * np.abs(np.einsum("ij,ij->i", nq, w_out - k_in))
+    quad = view.k * (np.abs(ltot.mean(axis=1) - ltot_c) + lift)
+    spread = view.k * (ltot.max(axis=1) - ltot.min(axis=1))
+    # sub-cells follow the path's and the surface's curvature where they matter: away from any
+    # stationary point (a large spread) a flat footprint's terms nearly cancel its neighbours'
+    flat = view.k * lift < QUADRATIC_RAD
+    nsub = np.where((spread > INNER_SPREAD_RAD) & flat, 1,
+                    np.clip(np.ceil(np.sqrt(quad / QUADRATIC_RAD)), 1, MAX_SUBCELLS)).astype(np.int64)
+    vertex_form = spread > SPLIT_RAD
+    if inner is None:
+        inner = np.zeros((len(pts), 4), bool)
+    integral, centre, lin_ref, t_i, t_p, t_l, coeff = kern.subcell_terms(
+        pts, lin4, src, view.eye, view.k, nsub, vertex_form, inner & (nsub == 1)[:, None], SPLIT_RAD, nq, ba, bb)
+    first_c = _first_point(first4, cen, nv)
+    mono = np.where(vertex_form, 0.0, scale * integral)
+    rows = np.nonzero((mono != 0) | (a_d != 0))[0]
+    em.add(cell[rows], b, first_c[rows], centre[rows], lin_ref[rows], mono[rows], a_d[rows], obj[rows], local[rows],
+           nv[rows], omega[rows], slab[rows])
+    if len(t_i):
+        first = np.where((nv[t_i] == 0)[:, None], t_p, first_c[t_i])
+        em.add(cell[t_i], b, first, t_p, t_l, scale[t_i] * coeff, np.zeros(len(t_i), complex), obj[t_i], local[t_i],
+               nv[t_i], omega[t_i], slab[t_i])
+
+
+def _first_point(first4: np.ndarray, cen: np.ndarray, nv: np.ndarray) -> np.ndarray:
+    """First reflection point of footprints: the mean of their corner rays' first points, or the
+    footprint itself when it is the first."""
+    out = cen.copy()
+    later = nv > 0
+    if later.any():
+        out[later] = first4[later].mean(axis=1)
+    return out
 
 
 def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tuple[PathSet, np.ndarray]:
@@ -504,6 +511,7 @@ def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tupl
     uniq = np.unique(corner_id)
     dirs_s = band.directions(level, uniq % ncol, uniq // ncol)
     omega = band.solid_angle(level, cells[:, 1])  # C
+    cell_angle = max(band.d_az, band.d_el) / (1 << level)
     centre = band.directions(level, cells[:, 0] + 0.5, cells[:, 1] + 0.5)
     p_cell = (view.rig.receiver.tx_power_w * view.tx_peak * view.rig.antenna.relative_gain(centre) * omega
               / FOUR_PI)
@@ -537,15 +545,29 @@ def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tupl
         status, cen, eu, ev, nq, area = kern.classify_tubes(
             ridx, valid, tri, p, nrm, tab.obj, tab.mat, ret, plane_tol, math.cos(math.radians(10.0)),
             math.cos(math.radians(45.0)))
-        if not final:
-            refine[tubes.cell[(status == kern.BOUNDARY) | (status == kern.SHAPE)]] = True
-            good = status == kern.REGULAR
+        lin_ray = length + t
+        boundary = status == kern.BOUNDARY
+        if final:
+            fine = boundary
         else:
-            good = (status == kern.REGULAR) | (status == kern.SHAPE)
+            # a boundary tube is split while its footprint is wider than refine_size_m
+            hit = np.where(ridx >= 0, valid[np.maximum(ridx, 0)], False)
+            reach = np.where(hit, lin_ray[np.maximum(ridx, 0)], 0.0).max(axis=1)
+            fine = boundary & (reach * cell_angle <= st.refine_size_m)
+            refine[tubes.cell[boundary & ~fine]] = True
+            # a tube too curved for its sub-cells to follow is split too
+            shape = np.nonzero(status == kern.SHAPE)[0]
+            if len(shape):
+                r = ridx[shape]
+                ba, bb = kern.bulge(p[r], nrm[r], nq[shape])
+                bend = view.k * 2.0 * np.abs(0.25 * (ba + bb))
+                refine[tubes.cell[shape[bend > MAX_SUBCELLS ** 2 * QUADRATIC_RAD]]] = True
+        # a curved tube (one object and material, normals within 45 degrees) is regular too: its
+        # footprint is the curved patch that its corners' normals describe (`sbr_kernels.bulge`)
+        good = (status == kern.REGULAR) | (status == kern.SHAPE)
         good &= ~refine[tubes.cell]
         sel = np.nonzero(good)[0]
         slab_t = _POPCOUNT[tubes.code] > 0
-        lin_ray = length + t
         if len(sel):
             r4 = ridx[sel]
             pts = p[r4]
@@ -560,11 +582,19 @@ def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tupl
                 tab.local[lead_tri], p_cell[tubes.cell[sel]], tubes.src[sel], view.eye, tab.eps, tab.thickness,
                 tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
             _glass_back(view, ret[c0], cen_s, f_po, f_d)
-            _quad_terms(view, em, tubes.cell[sel], b, r4, True, cen_s, f_po, f_d, lin_c, curv, hu, hv, pts, lin4,
-                        first_hit[r4], tab.obj[lead_tri], tab.local[lead_tri], tubes.nv[sel],
-                        omega[tubes.cell[sel]], slab_t[sel])
-        if final:
-            part = np.nonzero((status == kern.BOUNDARY) & ~refine[tubes.cell])[0]
+            # corner rays inside a plane region whose four tubes all take the vertex form there
+            ltot4 = lin4 + np.linalg.norm(pts - view.eye, axis=2)
+            vform = view.k * (ltot4.max(axis=1) - ltot4.min(axis=1)) > INNER_SPREAD_RAD
+            n_all = np.bincount(ridx[ridx >= 0], minlength=len(key))
+            r_vf = r4[vform].ravel()
+            n_vf = np.bincount(r_vf, minlength=len(key))
+            nsum = np.stack([np.bincount(r_vf, np.repeat(nq[sel][vform][:, x], 4), len(key)) for x in range(3)], 1)
+            inner = (n_all == 4) & (n_vf == 4) & (np.linalg.norm(nsum, axis=1) > 4.0 - 1e-9)
+            _quad_terms(view, em, tubes.cell[sel], b, cen_s, f_po, f_d, pts, lin4,
+                        first_hit[r4], tubes.src[sel], tab.obj[lead_tri], tab.local[lead_tri], tubes.nv[sel],
+                        omega[tubes.cell[sel]], slab_t[sel], inner[r4], nrm[r4], nq[sel])
+        if fine.any():
+            part = np.nonzero(fine & ~refine[tubes.cell])[0]
             if len(part):
                 _emit_partial(view, em, tubes, part, ridx[part], org, dirs, length, t, field, first_hit, valid, tri, p,
                               nrm, ret, p_cell, omega, b, slab_t, band, level, cells)
@@ -646,8 +676,8 @@ def _emit_partial(view, em, tubes, part, r4, org, dirs, length, t, field, first_
     kin_all /= np.linalg.norm(kin_all, axis=1, keepdims=True)
     jin_all = (field[rays] * members[..., None]).sum(axis=1) / count[:, None]
     lead_tri = tri[leads]
-    first_all = np.nanmean(np.where(members[..., None] > 0, first_hit[rays], np.nan), axis=1) \
-        if tubes.nv.max(initial=0) > 0 else None
+    wsum = members.sum(axis=1, keepdims=True)
+    first_all = np.nansum(first_hit[rays] * members[..., None], axis=1) / wsum if tubes.nv.max(initial=0) > 0 else None
     if frac.any():
         f = np.nonzero(frac)[0]
         cen_s, f_po, f_d, lin_c, curv, hu, hv = kern.tube_fields(
@@ -656,8 +686,8 @@ def _emit_partial(view, em, tubes, part, r4, org, dirs, length, t, field, first_
             tab.eps, tab.thickness, tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
         _glass_back(view, ret[leads[f]], cen_s, f_po, f_d)
         first4 = np.repeat((first_all[f] if first_all is not None else cen_s)[:, None, :], 4, axis=1)
-        _quad_terms(view, em, tubes.cell[sel[f]], b, rays[f], False, cen_s, f_po, f_d, lin_c, curv, hu, hv, q[f],
-                    lin4[f], first4, tab.obj[lead_tri[f]], tab.local[lead_tri[f]], tubes.nv[sel[f]],
+        _quad_terms(view, em, tubes.cell[sel[f]], b, cen_s, f_po, f_d, q[f], lin4[f],
+                    first4, tubes.src[sel[f]], tab.obj[lead_tri[f]], tab.local[lead_tri[f]], tubes.nv[sel[f]],
                     omega[tubes.cell[sel[f]]], slab_t[sel[f]])
     if not poly.any():
         return
@@ -705,7 +735,7 @@ def _emit_partial(view, em, tubes, part, r4, org, dirs, length, t, field, first_
     a_po, a_d = _amplitudes(view, cen_s, f_po, f_d, np.zeros(len(g)))
     first_c = first_all[g] if first_all is not None else cen_s
     cells_g = tubes.cell[sel[g]]
-    em.add(cells_g, b, em.next_keys(len(g)), np.zeros(len(g), np.int64), first_c, cen_s, lin_c, a_po, a_d,
+    em.add(cells_g, b, first_c, cen_s, lin_c, a_po, a_d,
            tab.obj[lead_tri[g]], tab.local[lead_tri[g]], tubes.nv[sel[g]], omega[cells_g], slab_t[sel[g]])
 
 
@@ -810,9 +840,8 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
         raise RimrError(f"sensor_to_world must be 4x4, got {pose.shape}")
     freq = sweep_centre_frequency_hz(rig)
     lam = SPEED_OF_LIGHT_M_PER_S / freq
-    floor_w = 0.0
-    if settings.power_floor_db is not None:
-        floor_w = rig.receiver.noise_power_w(rig.chirp.sample_rate_hz) * 10.0 ** (settings.power_floor_db / 10.0)
+    noise_w = rig.receiver.noise_power_w(rig.chirp.sample_rate_hz)
+    floor_w = noise_w * 10.0 ** (EARLY_FLOOR_DB / 10.0)
     view = _View(caster, _tables(scene, freq), settings, rig, np.ascontiguousarray(pose[:3, 3]),
                  np.ascontiguousarray(pose[:3, :3]), invert_pose(pose), 2.0 * math.pi / lam, lam,
                  2.0 * (settings.max_range_m or rig.chirp.max_range_m), math.sqrt(floor_w),
@@ -830,6 +859,8 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
     if settings.edges:
         from .edges import edge_paths
         parts.append(edge_paths(view))
-    paths = PathSet.concat(parts)
+    paths = compact(PathSet.concat(parts), lam)
+    if settings.prune_db is not None:
+        paths = prune(paths, noise_w * 10.0 ** (settings.prune_db / 10.0))
     log.debug("traced %d paths", len(paths))
     return paths

@@ -147,16 +147,21 @@ def classify_tubes(corner, valid, tri, p, nrm, tri_obj, tri_mat, ret_class, plan
             n[0], n[1], n[2] = -n[0], -n[1], -n[2]
         worst_cos = 1.0
         worst_off = 0.0
+        half_diag = 0.0
         for j in range(4):
             b = ci[j]
             cs = n[0] * nrm[b, 0] + n[1] * nrm[b, 1] + n[2] * nrm[b, 2]
             worst_cos = min(worst_cos, cs)
-            off = abs((p[b, 0] - c[0]) * n[0] + (p[b, 1] - c[1]) * n[1] + (p[b, 2] - c[2]) * n[2])
-            worst_off = max(worst_off, off)
+            d0, d1, d2 = p[b, 0] - c[0], p[b, 1] - c[1], p[b, 2] - c[2]
+            worst_off = max(worst_off, abs(d0 * n[0] + d1 * n[1] + d2 * n[2]))
+            half_diag = max(half_diag, math.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
         for j in range(3):
             cen[i, j], eu[i, j], ev[i, j], nq[i, j] = c[j], u[j], v[j], n[j]
         area[i] = ar
-        if worst_cos >= cos_tight and worst_off <= plane_tol:
+        # the surface between the corners: a normal that turns by angle a over the half diagonal d
+        # bulges by about a d / 2 (a cap whose corners lie in one plane is not flat)
+        sag = math.acos(min(max(worst_cos, -1.0), 1.0)) * half_diag * 0.5
+        if worst_off <= plane_tol and sag <= plane_tol and worst_cos >= cos_tight:
             status[i] = REGULAR
         elif worst_cos >= cos_loose:
             status[i] = SHAPE
@@ -537,3 +542,184 @@ def footprint_terms(pts, lin, ltot, scale, split, k):
             n = _tri_terms(out_t, out_kind, out_i, out_j, out_c, out_p, out_l, n, i, scale[i], pts[i], lin[i], ph,
                            a, b, c, area, split, k)
     return whole, out_t[:n], out_kind[:n], out_i[:n], out_j[:n], out_c[:n], out_p[:n], out_l[:n]
+
+
+@njit(nogil=True, cache=True)
+def _sub_phase(x0, x1, x2, w, src, eye, offset, k):
+    """Two-way phase k (L_in + L_out) at a point x of a footprint: L_in from the image source plus
+    the footprint's offset (0 for a chain of flat reflections), L_out to the radar."""
+    s0, s1, s2 = x0 - src[0], x1 - src[1], x2 - src[2]
+    e0, e1, e2 = x0 - eye[0], x1 - eye[1], x2 - eye[2]
+    lin = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2) + offset
+    return lin, k * (lin + math.sqrt(e0 * e0 + e1 * e1 + e2 * e2))
+
+
+@njit(nogil=True, cache=True)
+def bulge(pts, nrm, nq):
+    """Curved-patch coefficients (a, b) [T] of quad footprints: the surface is taken as
+    x(s, t) + h(s, t) nq over s, t in [-1/2, 1/2], x bilinear in the corners pts [T, 4, 3] and
+    h = a (s^2 - 1/4) + b (t^2 - 1/4), zero at the corners, fitted to the corners' normals nrm
+    [T, 4, 3] by least squares on the slopes h_s = -(n . u) / (n . nq), h_t = -(n . v) / (n . nq)
+    (u, v the quad's edge vectors). A plane gives a = b = 0; a sphere of radius R seen across a
+    quad of sides |u|, |v| gives a = -|u|^2 / (2 R), a cap bulging by -(a + b) / 4 at the centre."""
+    nt = pts.shape[0]
+    a = np.zeros(nt)
+    b = np.zeros(nt)
+    for i in range(nt):
+        u0 = 0.5 * ((pts[i, 1, 0] - pts[i, 0, 0]) + (pts[i, 2, 0] - pts[i, 3, 0]))
+        u1 = 0.5 * ((pts[i, 1, 1] - pts[i, 0, 1]) + (pts[i, 2, 1] - pts[i, 3, 1]))
+        u2 = 0.5 * ((pts[i, 1, 2] - pts[i, 0, 2]) + (pts[i, 2, 2] - pts[i, 3, 2]))
+        v0 = 0.5 * ((pts[i, 3, 0] - pts[i, 0, 0]) + (pts[i, 2, 0] - pts[i, 1, 0]))
+        v1 = 0.5 * ((pts[i, 3, 1] - pts[i, 0, 1]) + (pts[i, 2, 1] - pts[i, 1, 1]))
+        v2 = 0.5 * ((pts[i, 3, 2] - pts[i, 0, 2]) + (pts[i, 2, 2] - pts[i, 1, 2]))
+        sa = 0.0
+        sb = 0.0
+        for j in range(4):
+            su = 1.0 if (j == 1 or j == 2) else -1.0
+            sv = 1.0 if (j == 2 or j == 3) else -1.0
+            nd = nrm[i, j, 0] * nq[i, 0] + nrm[i, j, 1] * nq[i, 1] + nrm[i, j, 2] * nq[i, 2]
+            if nd <= 1e-6:
+                continue
+            hs = -(nrm[i, j, 0] * u0 + nrm[i, j, 1] * u1 + nrm[i, j, 2] * u2) / nd
+            ht = -(nrm[i, j, 0] * v0 + nrm[i, j, 1] * v1 + nrm[i, j, 2] * v2) / nd
+            sa += 0.25 * hs * su  # h_s = 2 a s = +-a at s = +-1/2
+            sb += 0.25 * ht * sv
+        a[i] = sa
+        b[i] = sb
+    return a, b
+
+
+@njit(nogil=True, cache=True)
+def subcell_terms(pts, lin, src, eye, k, nsub, vertex_form, inner, split, nq, ba, bb):
+    """Phase integrals of quad footprints pts [T, 4, 3] (corners in cell order 00, 10, 11, 01;
+    incident lengths lin [T, 4]; image sources src [T, 3]) over nsub[T] x nsub[T] sub-cells: the
+    sub-vertices lie on the curved patch of `bulge` (coefficients ba, bb [T] along the quad normal
+    nq [T, 3]; 0 for a plane), their phase is exact (the image source's distance plus the corners'
+    mean offset from it, plus the return leg), so the path's curvature across a large tube and the
+    surface's own are followed; each sub-cell is a parallelogram with a linear phase and the mean
+    quadratic part of its corners (a third of theirs).
+
+    Footprints with vertex_form[i] False give one value: the integral relative to the phase at the
+    centroid (returned in `integral`, to be written as one term there). The others (next to a
+    boundary, where each term's phase must follow the frequency) are written as point terms:
+    every sub-cell whose phases spread over more than `split` in the stable divided-difference
+    form of its two triangles (`_tri_terms`), the others as one term at their centre. For a
+    footprint of one sub-cell, the terms at corners marked `inner` [T, 4] (all four tubes around
+    them are in this form on one plane) and on edges between two of them are left out: there the
+    neighbours' coefficients cancel exactly for a linear phase, and what is left is the path's
+    curvature, far below the cube's noise (`paths.prune` would drop it). Returns
+    (integral [T], terms: tube, point [M, 3], incident length [M], coefficient [M]); coefficients
+    multiply exp(j k L) of the term's own path; the value of a whole footprint multiplies exp(j k L)
+    of the path through its centroid (on the patch: returned, with its incident length,
+    centre [T, 3] and lin_ref [T])."""
+    nt = pts.shape[0]
+    centre = np.zeros((nt, 3))
+    integral = np.zeros(nt, np.complex128)
+    lin_ref = np.zeros(nt)
+    cap = 0
+    for i in range(nt):
+        if vertex_form[i]:
+            cap += 6 * nsub[i] * nsub[i]
+    out_t = np.empty(cap, np.int64)
+    out_kind = np.empty(cap, np.int8)
+    out_i = np.empty(cap, np.int64)
+    out_j = np.empty(cap, np.int64)
+    out_c = np.empty(cap, np.complex128)
+    out_p = np.zeros((cap, 3))
+    out_l = np.zeros(cap)
+    t_p = np.zeros((cap, 3))
+    t_l = np.zeros(cap)
+    n = 0
+    sp = np.empty((4, 3))
+    sl = np.empty(4)
+    sph = np.empty(4)
+    for i in range(nt):
+        m = nsub[i]
+        # offset of the corners' incident lengths from the image source's distances
+        off = 0.0
+        for j in range(4):
+            s0, s1, s2 = pts[i, j, 0] - src[i, 0], pts[i, j, 1] - src[i, 1], pts[i, j, 2] - src[i, 2]
+            off += 0.25 * (lin[i, j] - math.sqrt(s0 * s0 + s1 * s1 + s2 * s2))
+        hc = -0.25 * (ba[i] + bb[i])  # the patch's height at the centre
+        c0 = 0.25 * (pts[i, 0, 0] + pts[i, 1, 0] + pts[i, 2, 0] + pts[i, 3, 0]) + hc * nq[i, 0]
+        c1 = 0.25 * (pts[i, 0, 1] + pts[i, 1, 1] + pts[i, 2, 1] + pts[i, 3, 1]) + hc * nq[i, 1]
+        c2 = 0.25 * (pts[i, 0, 2] + pts[i, 1, 2] + pts[i, 2, 2] + pts[i, 3, 2]) + hc * nq[i, 2]
+        centre[i, 0], centre[i, 1], centre[i, 2] = c0, c1, c2
+        lin_ref[i], ph_ref = _sub_phase(c0, c1, c2, 0.0, src[i], eye, off, k)
+        for a in range(m):
+            for b in range(m):
+                # sub-cell corners in cell order, bilinear in the footprint's corners
+                for q in range(4):
+                    u = (a + (1 if q == 1 or q == 2 else 0)) / m
+                    v = (b + (1 if q == 2 or q == 3 else 0)) / m
+                    hq = ba[i] * ((u - 0.5) ** 2 - 0.25) + bb[i] * ((v - 0.5) ** 2 - 0.25)
+                    for x in range(3):
+                        sp[q, x] = ((1 - u) * (1 - v) * pts[i, 0, x] + u * (1 - v) * pts[i, 1, x]
+                                    + u * v * pts[i, 2, x] + (1 - u) * v * pts[i, 3, x]) + hq * nq[i, x]
+                    sl[q], sph[q] = _sub_phase(sp[q, 0], sp[q, 1], sp[q, 2], 0.0, src[i], eye, off, k)
+                    sph[q] -= ph_ref
+                e0 = 0.5 * ((sp[1, 0] - sp[0, 0]) + (sp[2, 0] - sp[3, 0]))
+                e1 = 0.5 * ((sp[1, 1] - sp[0, 1]) + (sp[2, 1] - sp[3, 1]))
+                e2 = 0.5 * ((sp[1, 2] - sp[0, 2]) + (sp[2, 2] - sp[3, 2]))
+                f0 = 0.5 * ((sp[3, 0] - sp[0, 0]) + (sp[2, 0] - sp[1, 0]))
+                f1 = 0.5 * ((sp[3, 1] - sp[0, 1]) + (sp[2, 1] - sp[1, 1]))
+                f2 = 0.5 * ((sp[3, 2] - sp[0, 2]) + (sp[2, 2] - sp[1, 2]))
+                x0, x1, x2 = e1 * f2 - e2 * f1, e2 * f0 - e0 * f2, e0 * f1 - e1 * f0
+                area = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+                lo = min(min(sph[0], sph[1]), min(sph[2], sph[3]))
+                hi = max(max(sph[0], sph[1]), max(sph[2], sph[3]))
+                uc, vc = (a + 0.5) / m, (b + 0.5) / m
+                hq = ba[i] * ((uc - 0.5) ** 2 - 0.25) + bb[i] * ((vc - 0.5) ** 2 - 0.25)
+                cx = ((1 - uc) * (1 - vc) * pts[i, 0, 0] + uc * (1 - vc) * pts[i, 1, 0] + uc * vc * pts[i, 2, 0]
+                      + (1 - uc) * vc * pts[i, 3, 0]) + hq * nq[i, 0]
+                cy = ((1 - uc) * (1 - vc) * pts[i, 0, 1] + uc * (1 - vc) * pts[i, 1, 1] + uc * vc * pts[i, 2, 1]
+                      + (1 - uc) * vc * pts[i, 3, 1]) + hq * nq[i, 1]
+                cz = ((1 - uc) * (1 - vc) * pts[i, 0, 2] + uc * (1 - vc) * pts[i, 1, 2] + uc * vc * pts[i, 2, 2]
+                      + (1 - uc) * vc * pts[i, 3, 2]) + hq * nq[i, 2]
+                lc, phc = _sub_phase(cx, cy, cz, 0.0, src[i], eye, off, k)
+                phc -= ph_ref
+                hu = 0.25 * ((sph[1] - sph[0]) + (sph[2] - sph[3]))
+                hv = 0.25 * ((sph[3] - sph[0]) + (sph[2] - sph[1]))
+                quad = 0.25 * (sph[0] + sph[1] + sph[2] + sph[3]) - phc
+                val = area * sinc(hu) * sinc(hv) * cmath.exp(1j * (phc + quad / 3.0))
+                if not vertex_form[i]:
+                    integral[i] += val
+                    continue
+                if hi - lo <= split:
+                    out_t[n], out_kind[n], out_i[n], out_j[n] = i, TERM_CENTROID, 0, 0
+                    t_p[n, 0], t_p[n, 1], t_p[n, 2] = cx, cy, cz
+                    t_l[n] = lc
+                    out_c[n] = val * cmath.exp(-1j * phc)
+                    n += 1
+                    continue
+                start = n
+                for (ta, tb, tc) in ((0, 1, 2), (0, 2, 3)):
+                    g0, g1, g2 = sp[tb, 0] - sp[ta, 0], sp[tb, 1] - sp[ta, 1], sp[tb, 2] - sp[ta, 2]
+                    h0, h1, h2 = sp[tc, 0] - sp[ta, 0], sp[tc, 1] - sp[ta, 1], sp[tc, 2] - sp[ta, 2]
+                    y0, y1, y2 = g1 * h2 - g2 * h1, g2 * h0 - g0 * h2, g0 * h1 - g1 * h0
+                    at = 0.5 * math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+                    n = _tri_terms(out_t, out_kind, out_i, out_j, out_c, out_p, out_l, n, i, 1.0, sp, sl, sph, ta,
+                                   tb, tc, at, split, k)
+                if m == 1:  # drop the terms that cancel against the neighbours'
+                    w = start
+                    for r in range(start, n):
+                        if out_kind[r] == TERM_VERTEX and inner[i, out_i[r]]:
+                            continue
+                        if out_kind[r] == TERM_EDGE and inner[i, out_i[r]] and inner[i, out_j[r]] and \
+                                (out_i[r] + out_j[r]) % 2 == 1:
+                            continue
+                        out_t[w], out_kind[w], out_i[w], out_j[w], out_c[w] = out_t[r], out_kind[r], out_i[r], out_j[r], out_c[r]
+                        out_p[w] = out_p[r]
+                        out_l[w] = out_l[r]
+                        w += 1
+                    n = w
+                for r in range(start, n):  # the vertex / edge terms' own points and lengths
+                    if out_kind[r] == TERM_CENTROID:
+                        t_p[r] = out_p[r]
+                        t_l[r] = out_l[r]
+                    else:
+                        qa, qb = out_i[r], out_j[r]
+                        for x in range(3):
+                            t_p[r, x] = 0.5 * (sp[qa, x] + sp[qb, x])
+                        t_l[r] = 0.5 * (sl[qa] + sl[qb])
+    return integral, centre, lin_ref, out_t[:n], t_p[:n], t_l[:n], out_c[:n]
