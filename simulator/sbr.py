@@ -130,7 +130,7 @@ class TraceSettings:
 #: presets: the same finest tube (about 0.03 deg) at every preset; draft and high differ in the
 #: coarse grid, which sets how finely curved surfaces and small features are resolved
 TRACE_PRESETS = {
-    "draft": TraceSettings(angular_step_deg=0.5, max_bounces=2, refine_levels=3),
+    "draft": TraceSettings(angular_step_deg=0.5, max_bounces=3, refine_levels=3),
     "default": TraceSettings(),
     "high": TraceSettings(angular_step_deg=0.1, max_bounces=4, refine_levels=1),
 }
@@ -527,10 +527,11 @@ def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tupl
     tubes = _Tubes(np.arange(n_c), np.zeros(n_c, np.int64), np.broadcast_to(view.eye, (n_c, 3)).copy(),
                    np.full((n_c, 3), np.nan), np.zeros(n_c, np.int64))
     refine = np.zeros(n_c, bool)
+    polys = _Polys.empty()
     em = _Emitter()
     plane_tol = st.plane_tol_wavelengths * view.lam
     for b in range(1, st.max_bounces + 1):
-        if not len(tubes.cell):
+        if not len(tubes.cell) and not len(polys):
             break
         prim = _cast(view, org, dirs, view.max_len - length)
         valid, t, p, nrm, cos = kern.hits(prim, org, dirs, tab.v0, tab.normals)
@@ -593,12 +594,17 @@ def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tupl
             _quad_terms(view, em, tubes.cell[sel], b, cen_s, f_po, f_d, pts, lin4,
                         first_hit[r4], tubes.src[sel], tab.obj[lead_tri], tab.local[lead_tri], tubes.nv[sel],
                         omega[tubes.cell[sel]], slab_t[sel], inner[r4], nrm[r4], nq[sel])
+        # polygon tubes: the boundary tubes of the finest size, and those carried on from earlier bounces
+        if len(polys):
+            polys = _poly_step(view, em, band, level, cells, polys, _poly_hits(view, polys, b), b, p_cell, omega)
         if fine.any():
             part = np.nonzero(fine & ~refine[tubes.cell])[0]
             if len(part):
-                _emit_partial(view, em, tubes, part, ridx[part], org, dirs, length, t, field, first_hit, valid, tri, p,
-                              nrm, ret, p_cell, omega, b, slab_t, band, level, cells)
-        if b == st.max_bounces or not len(sel):
+                new = _quads_to_polys(tubes, part, ridx, cells, org, dirs, length, field, first_hit)
+                new = _poly_step(view, em, band, level, cells, new, _quad_hits_as_poly(part, ridx, valid, t, p, nrm,
+                                                                                       cos, tri, ret), b, p_cell, omega)
+                polys = _concat_polys(polys, new)
+        if b == st.max_bounces or (not len(sel) and not len(polys)):
             break
         # children: the reflected tube, and the transmitted one on a slab
         glass = tab.slab_tri[tri[ridx[sel, 0]]]
@@ -648,125 +654,280 @@ def _glass_back(view: _View, ret_lead: np.ndarray, cen: np.ndarray, f_po: np.nda
 
 #: bisection steps that place a boundary inside a finest-level tube (to 1/64 of its width)
 BISECTION_STEPS = 6
+#: most vertices a polygon tube may have (a convex polygon cut by a line gains at most one)
+MAX_VERTICES = 8
 
 
-def _emit_partial(view, em, tubes, part, r4, org, dirs, length, t, field, first_hit, valid, tri, p, nrm, ret, p_cell,
-                  omega, b, slab_t, band, level, cells) -> None:
-    """Tubes across a boundary at the finest level. Each surface X among the corner hits whose
-    corners are contiguous around the cell gets its exact lit polygon: its corners plus the two
-    points where the cell's edges leave X, found by bisection with rays traced along the tube's
-    own chain of interactions; the polygon's PO integral is exact for a piecewise-linear phase. A
-    surface on two opposite corners only gets the share of the cell's footprint on its plane of
-    the corners that hit it."""
+@dataclass
+class _Polys:
+    """Polygon tubes: the lit parts of finest-level tubes that a boundary crosses. Each vertex is a
+    ray (its grid coordinates in the level's cell grid and its state for the coming bounce); the
+    polygon's power is its share `frac` of its cell's (by area in the grid)."""
+
+    cell: np.ndarray  #: [P]
+    code: np.ndarray  #: [P]
+    src: np.ndarray  #: [P, 3]
+    nv: np.ndarray  #: [P] reflection points so far
+    nvert: np.ndarray  #: [P]
+    g: np.ndarray  #: [P, V, 2] grid coordinates of the vertices
+    org: np.ndarray  #: [P, V, 3]
+    dirs: np.ndarray  #: [P, V, 3]
+    length: np.ndarray  #: [P, V]
+    field: np.ndarray  #: [P, V, 3] complex
+    first: np.ndarray  #: [P, V, 3] first reflection point of each vertex ray (NaN before it)
+
+    @staticmethod
+    def empty() -> "_Polys":
+        v = MAX_VERTICES
+        z = np.zeros(0, np.int64)
+        return _Polys(z, z, np.zeros((0, 3)), z, z, np.zeros((0, v, 2)), np.zeros((0, v, 3)), np.zeros((0, v, 3)),
+                      np.zeros((0, v)), np.zeros((0, v, 3), complex), np.zeros((0, v, 3)))
+
+    def __len__(self) -> int:
+        return len(self.cell)
+
+
+@dataclass
+class _PolyHits:
+    """The hits of polygon tubes' vertex rays at one bounce (flattened [P, V] arrays)."""
+
+    valid: np.ndarray
+    t: np.ndarray
+    p: np.ndarray
+    nrm: np.ndarray
+    cos: np.ndarray
+    tri: np.ndarray
+    ret: np.ndarray
+
+
+def _poly_hits(view: _View, polys: _Polys, b: int) -> _PolyHits:
+    tab = view.tab
+    n, v = polys.g.shape[:2]
+    used = np.arange(v)[None, :] < polys.nvert[:, None]
+    org, dirs, length = polys.org[used], polys.dirs[used], polys.length[used]
+    prim = _cast(view, org, dirs, view.max_len - length)
+    ok, t, p, nrm, cos = kern.hits(prim, org, dirs, tab.v0, tab.normals)
+    tri = np.where(ok, prim, 0)
+    pc = _POPCOUNT[np.repeat(polys.code, polys.nvert)]
+    need = ok & ((b - pc >= 2) | (pc > 0))
+    ret = np.full(len(ok), kern.RET_FREE, np.int8)
+    if need.any():
+        ret[need] = _return_classes(view, p[need], nrm[need])
+
+    def full(x, fill):
+        out = np.full((n, v) + x.shape[1:], fill, x.dtype)
+        out[used] = x
+        return out
+    return _PolyHits(full(ok, False), full(t, 0.0), full(p, 0.0), full(nrm, 0.0), full(cos, 0.0), full(tri, 0),
+                     full(ret, kern.RET_BLOCKED))
+
+
+def _poly_step(view, em, band, level, cells, polys: _Polys, h: _PolyHits, b: int, p_cell, omega) -> _Polys:
+    """One bounce of polygon tubes whose vertex hits are `h`: a polygon whose vertices all hit one
+    surface (object, material, plane, return-leg class) is lit whole; otherwise every run of
+    vertices on one surface becomes a polygon of its own, closed by the two points where its
+    edges leave that surface, found by bisection along the polygon's own chain of interactions.
+    Lit polygons radiate (`sbr_kernels.polygon_fields`, exact for a phase linear on the
+    triangles of its fan) and, below the last bounce, continue as the polygons of their vertex
+    rays' reflections (and transmissions through a slab)."""
     tab, st = view.tab, view.settings
     tol = st.plane_tol_wavelengths * view.lam
-    rows, leads, members = _clusters(r4, valid, tri, p, nrm, tab.obj, tab.mat, ret, tol)
-    if not len(rows):
-        return
-    sel = part[rows]
-    rays = r4[rows]
-    q, lin4, ok = kern.plane_points(rays, org, dirs, length, p[leads], nrm[leads])
-    _, _, _, _, a_full = kern.quads(q)
-    count = members.sum(axis=1)
-    runs = np.array([_contiguous_run(m) for m in members], np.int64)  # first corner of the run, -1 = none
-    ok &= a_full > 0
-    poly = ok & (runs >= 0)
-    frac = ok & (runs < 0)
-    kin_all = (dirs[rays] * members[..., None]).sum(axis=1)
-    kin_all /= np.linalg.norm(kin_all, axis=1, keepdims=True)
-    jin_all = (field[rays] * members[..., None]).sum(axis=1) / count[:, None]
-    lead_tri = tri[leads]
-    wsum = members.sum(axis=1, keepdims=True)
-    first_all = np.nansum(first_hit[rays] * members[..., None], axis=1) / wsum if tubes.nv.max(initial=0) > 0 else None
-    if frac.any():
-        f = np.nonzero(frac)[0]
-        cen_s, f_po, f_d, lin_c, curv, hu, hv = kern.tube_fields(
-            q[f], lin4[f], kin_all[f], jin_all[f], nrm[leads[f]], count[f] / 4.0, tab.mat[lead_tri[f]],
-            tab.obj[lead_tri[f]], tab.local[lead_tri[f]], p_cell[tubes.cell[sel[f]]], tubes.src[sel[f]], view.eye,
-            tab.eps, tab.thickness, tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
-        _glass_back(view, ret[leads[f]], cen_s, f_po, f_d)
-        first4 = np.repeat((first_all[f] if first_all is not None else cen_s)[:, None, :], 4, axis=1)
-        _quad_terms(view, em, tubes.cell[sel[f]], b, cen_s, f_po, f_d, q[f], lin4[f],
-                    first4, tubes.src[sel[f]], tab.obj[lead_tri[f]], tab.local[lead_tri[f]], tubes.nv[sel[f]],
-                    omega[tubes.cell[sel[f]]], slab_t[sel[f]])
-    if not poly.any():
-        return
-    g = np.nonzero(poly)[0]
-    start, m = runs[g], count[g].astype(np.int64)
-    # the two cell edges where X ends: (its first corner <- the corner before) and (its last -> the next)
-    ca = np.stack([start, (start + m - 1) % 4], axis=1)  # X corners
-    cb = np.stack([(start + 3) % 4, (start + m) % 4], axis=1)  # their non-X neighbours
-    cell_ij = cells[tubes.cell[sel[g]]].astype(np.float64)
-    pa = cell_ij[:, None, :] + _CORNERS[ca]  # G 2 2: grid coordinates of the X corners
-    pb = cell_ij[:, None, :] + _CORNERS[cb]
-    rays_g = rays[g]
-    lin_corner = length[rays_g] + t[rays_g]
-    xr = np.take_along_axis(rays_g, ca, axis=1)  # G 2: ray of each X corner
-    best_p = p[xr].copy()
-    best_l = length[xr] + t[xr]
-    lo = np.zeros((len(g), 2))
-    hi = np.ones((len(g), 2))
-    lead_g = leads[g]
-    code = np.repeat(tubes.code[sel[g]], 2)
+    if not len(polys):
+        return _Polys.empty()
+    # split every polygon into runs of vertices on one surface
+    runs = kern.polygon_runs(polys.nvert, h.valid, h.tri, h.p, h.nrm, h.ret, tab.obj, tab.mat, tol,
+                             math.cos(math.radians(45.0)))
+    r_poly, r_start, r_len, r_whole = runs
+    if not len(r_poly):
+        return _Polys.empty()
+    n_r = len(r_poly)
+    v = MAX_VERTICES
+    g = np.zeros((n_r, v, 2))
+    hp = np.zeros((n_r, v, 3))
+    hl = np.zeros((n_r, v))
+    hn = np.zeros((n_r, v, 3))
+    hc = np.zeros((n_r, v))
+    htri = np.zeros((n_r, v), np.int64)
+    org = np.zeros((n_r, v, 3))
+    dirs = np.zeros((n_r, v, 3))
+    length = np.zeros((n_r, v))
+    field = np.zeros((n_r, v, 3), complex)
+    first = np.full((n_r, v, 3), np.nan)
+    nvert = np.where(r_whole, polys.nvert[r_poly], np.minimum(r_len + 2, v))
+    keep_run = r_whole | (r_len + 2 <= v)
+    # the run's own vertices (after the entry point when it is cut)
+    for q in range(n_r):
+        if not keep_run[q]:
+            continue
+        i, s0, m = r_poly[q], r_start[q], r_len[q]
+        nv_i = polys.nvert[i]
+        off = 0 if r_whole[q] else 1
+        for j in range(m):
+            src_j = (s0 + j) % nv_i
+            dst = off + j
+            g[q, dst], hp[q, dst], hl[q, dst] = polys.g[i, src_j], h.p[i, src_j], polys.length[i, src_j] + h.t[i, src_j]
+            hn[q, dst], hc[q, dst], htri[q, dst] = h.nrm[i, src_j], h.cos[i, src_j], h.tri[i, src_j]
+            org[q, dst], dirs[q, dst], length[q, dst] = polys.org[i, src_j], polys.dirs[i, src_j], polys.length[i, src_j]
+            field[q, dst], first[q, dst] = polys.field[i, src_j], polys.first[i, src_j]
+    cut = np.nonzero(keep_run & ~r_whole)[0]
+    if len(cut):
+        # the two edges where the run ends: (vertex before -> first of the run), (last -> vertex after)
+        i = r_poly[cut]
+        nv_i = polys.nvert[i]
+        first_v = r_start[cut]
+        last_v = (r_start[cut] + r_len[cut] - 1) % nv_i
+        before = (first_v - 1) % nv_i
+        after = (last_v + 1) % nv_i
+        ga = np.stack([polys.g[i, first_v], polys.g[i, last_v]], axis=1)  # C 2 2: on the surface
+        gb = np.stack([polys.g[i, before], polys.g[i, after]], axis=1)  # off it
+        lead_p = h.p[i, first_v]
+        lead_n = h.nrm[i, first_v]
+        lead_tri = h.tri[i, first_v]
+        best = _bisect(view, band, level, ga, gb, polys.code[i], b, lead_p, lead_n, lead_tri, tol)
+        bg, bstate, bhit = best
+        q_in, q_out = 0, (r_len[cut] + 1)
+        rows = cut
+        for side, pos in ((0, np.zeros(len(cut), np.int64)), (1, r_len[cut] + 1)):
+            g[rows, pos] = bg[:, side]
+            org[rows, pos], dirs[rows, pos], length[rows, pos] = bstate[0][:, side], bstate[1][:, side], bstate[2][:, side]
+            field[rows, pos], first[rows, pos] = bstate[3][:, side], bstate[4][:, side]
+            hp[rows, pos], hl[rows, pos], hn[rows, pos] = bhit[0][:, side], bhit[1][:, side], bhit[2][:, side]
+            hc[rows, pos], htri[rows, pos] = bhit[3][:, side], bhit[4][:, side]
+    sel = np.nonzero(keep_run)[0]
+    if not len(sel):
+        return _Polys.empty()
+    g, hp, hl, hn, hc, htri = g[sel], hp[sel], hl[sel], hn[sel], hc[sel], htri[sel]
+    org, dirs, length, field, first, nvert = org[sel], dirs[sel], length[sel], field[sel], first[sel], nvert[sel]
+    pi = r_poly[sel]
+    cell, code, src, nv = polys.cell[pi], polys.code[pi], polys.src[pi], polys.nv[pi]
+    ret_lead = h.ret[pi, np.where(r_whole[sel], 0, r_start[sel])]
+    # radiate: the polygon of hit points on the lead vertex's plane
+    used = np.arange(v)[None, :] < nvert[:, None]
+    frac = np.abs(_shoelace(g, nvert, cells[cell].astype(np.float64)))
+    area = kern.polygon_areas(hp, nvert)
+    ok = (frac > 0) & (area > 0)
+    w = used.astype(np.float64)
+    kin = (dirs * w[..., None]).sum(axis=1)
+    kin /= np.maximum(np.linalg.norm(kin, axis=1, keepdims=True), 1e-300)
+    jin = (field * w[..., None]).sum(axis=1) / nvert[:, None]
+    nq = hn[:, 0]
+    lead = htri[:, 0]
+    a_full = np.where(ok, area / np.where(frac > 0, frac, 1.0), 0.0)
+    cen_s, f_po, f_d, lin_c = kern.polygon_fields(
+        hp, nvert, hl, a_full, kin, jin, nq, tab.mat[lead], tab.obj[lead], tab.local[lead], p_cell[cell], src, view.eye,
+        tab.eps, tab.thickness, tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
+    _glass_back(view, ret_lead, cen_s, f_po, f_d)
+    a_po, a_d = _amplitudes(view, cen_s, f_po, f_d, np.zeros(len(cen_s)))
+    first_c = np.where((nv == 0)[:, None], cen_s,
+                       np.nansum(np.where(used[..., None], first, 0.0), axis=1) / nvert[:, None])
+    slab = _POPCOUNT[code] > 0
+    em.add(cell[ok], b, first_c[ok], cen_s[ok], lin_c[ok], a_po[ok], a_d[ok], tab.obj[lead[ok]], tab.local[lead[ok]],
+           nv[ok], omega[cell[ok]], slab[ok])
+    if b == st.max_bounces:
+        return _Polys.empty()
+    # continue: the reflected polygon, and the transmitted one on a slab
+    glass = tab.slab_tri[lead] & ok
+    parent = np.concatenate([np.nonzero(ok)[0], np.nonzero(glass)[0]])
+    branch = np.concatenate([np.zeros(int(ok.sum()), np.int64), np.ones(int(glass.sum()), np.int64)])
+    if not len(parent):
+        return _Polys.empty()
+    nvp = nvert[parent]
+    usedp = np.arange(v)[None, :] < nvp[:, None]
+    rows, cols = np.nonzero(usedp)
+    pr = parent[rows]
+    flat = lambda x: x[pr, cols]
+    br = branch[rows]
+    o2, d2, l2, j2 = kern.spawn(np.arange(len(rows)), br, flat(org), flat(dirs), flat(length), flat(field), flat(hl) -
+                                flat(length), flat(hp), flat(hn), flat(hc), flat(htri), tab.mat, tab.eps,
+                                tab.thickness, tab.rms, view.k, st.offset_m)
+    starts = (br == 0) & (nv[pr] == 0)
+    f2 = np.where(starts[:, None], flat(hp), flat(first))
+    shape = (len(parent), v)
+    out = _Polys(cell[parent], (code[parent] << 1) | branch, src[parent].copy(), nv[parent] + (branch == 0), nvp,
+                 g[parent], np.zeros(shape + (3,)), np.zeros(shape + (3,)), np.zeros(shape), np.zeros(shape + (3,), complex),
+                 np.full(shape + (3,), np.nan))
+    refl = branch == 0
+    out.src[refl] = _reflect_points(out.src[refl], cen_s[parent][refl], nq[parent][refl])
+    for arr, val in ((out.org, o2), (out.dirs, d2), (out.length, l2), (out.field, j2), (out.first, f2)):
+        arr[rows, cols] = val
+    strong = np.abs(out.field).max(axis=(1, 2)) >= _MIN_FIELD
+    return _take_polys(out, np.nonzero(strong)[0])
+
+
+def _concat_polys(a: _Polys, b: _Polys) -> _Polys:
+    if not len(a):
+        return b
+    if not len(b):
+        return a
+    return _Polys(*(np.concatenate([getattr(a, f), getattr(b, f)]) for f in _POLY_FIELDS))
+
+
+_POLY_FIELDS = ("cell", "code", "src", "nv", "nvert", "g", "org", "dirs", "length", "field", "first")
+
+
+def _take_polys(p: _Polys, idx) -> _Polys:
+    return _Polys(*(getattr(p, f)[idx] for f in ("cell", "code", "src", "nv", "nvert", "g", "org", "dirs", "length",
+                                                  "field", "first")))
+
+
+def _shoelace(g: np.ndarray, nvert: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Signed area of polygons g [P, V, 2] (first nvert vertices) in grid units."""
+    v = g.shape[1]
+    idx = np.arange(v)
+    nxt = np.where(idx[None, :] + 1 < nvert[:, None], idx[None, :] + 1, 0)
+    used = idx[None, :] < nvert[:, None]
+    x, y = g[..., 0] - origin[:, None, 0], g[..., 1] - origin[:, None, 1]
+    xn, yn = np.take_along_axis(x, nxt, 1), np.take_along_axis(y, nxt, 1)
+    return 0.5 * np.where(used, x * yn - xn * y, 0.0).sum(axis=1)
+
+
+def _bisect(view, band, level, ga, gb, code, b, lead_p, lead_n, lead_tri, tol):
+    """Where the segments ga -> gb [C, 2, 2] (grid coordinates; ga on the surface of the lead hit,
+    gb off it) leave that surface at bounce b: bisection with rays traced along `code`. Returns the
+    last grid point found on the surface [C, 2, 2], its ray's state (org, dirs, length, field, first)
+    and its hit (point, incident length, normal, cos, triangle)."""
+    c = len(ga)
+    lo = np.zeros((c, 2))
+    hi = np.ones((c, 2))
+    code2 = np.repeat(code, 2)
+    lp, ln, lt = np.repeat(lead_p, 2, axis=0), np.repeat(lead_n, 2, axis=0), np.repeat(lead_tri, 2)
+    # the state and hit at the surface end start as those of ga (traced once)
+    state, hit, on = _chain_hits(view, band, level, ga.reshape(-1, 2), code2, b, lp, ln, lt, tol)
     for _ in range(BISECTION_STEPS):
         mid = 0.5 * (lo + hi)
-        ij = pa + (pb - pa) * mid[..., None]
-        hit_p, hit_l, on = _chain_hits(view, band, level, ij.reshape(-1, 2), code, b, lead_g.repeat(2), tri, p,
-                                       nrm, tol)
-        hit_p, hit_l, on = hit_p.reshape(-1, 2, 3), hit_l.reshape(-1, 2), on.reshape(-1, 2)
-        lo = np.where(on, mid, lo)
-        hi = np.where(on, hi, mid)
-        best_p = np.where(on[..., None], hit_p, best_p)
-        best_l = np.where(on, hit_l, best_l)
-    nvert = m + 2
-    verts = np.zeros((len(g), 5, 3))
-    vlin = np.zeros((len(g), 5))
-    for r in range(len(g)):
-        verts[r, 0], vlin[r, 0] = best_p[r, 0], best_l[r, 0]
-        for j in range(m[r]):
-            c = (start[r] + j) % 4
-            verts[r, 1 + j], vlin[r, 1 + j] = p[rays_g[r, c]], lin_corner[r, c]
-        verts[r, m[r] + 1], vlin[r, m[r] + 1] = best_p[r, 1], best_l[r, 1]
-    cen_s, f_po, f_d, lin_c = kern.polygon_fields(
-        verts, nvert, vlin, a_full[g], kin_all[g], jin_all[g], nrm[lead_g], tab.mat[lead_tri[g]], tab.obj[lead_tri[g]],
-        tab.local[lead_tri[g]], p_cell[tubes.cell[sel[g]]], tubes.src[sel[g]], view.eye, tab.eps, tab.thickness,
-        tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
-    _glass_back(view, ret[lead_g], cen_s, f_po, f_d)
-    a_po, a_d = _amplitudes(view, cen_s, f_po, f_d, np.zeros(len(g)))
-    first_c = first_all[g] if first_all is not None else cen_s
-    cells_g = tubes.cell[sel[g]]
-    em.add(cells_g, b, first_c, cen_s, lin_c, a_po, a_d,
-           tab.obj[lead_tri[g]], tab.local[lead_tri[g]], tubes.nv[sel[g]], omega[cells_g], slab_t[sel[g]])
+        ij = ga + (gb - ga) * mid[..., None]
+        s2, h2, on2 = _chain_hits(view, band, level, ij.reshape(-1, 2), code2, b, lp, ln, lt, tol)
+        on2 = on2.reshape(c, 2)
+        lo = np.where(on2, mid, lo)
+        hi = np.where(on2, hi, mid)
+        upd = on2.ravel()
+        state = tuple(np.where(upd.reshape((-1,) + (1,) * (x.ndim - 1)), y, x) for x, y in zip(state, s2))
+        hit = tuple(np.where(upd.reshape((-1,) + (1,) * (x.ndim - 1)), y, x) for x, y in zip(hit, h2))
+    g_best = ga + (gb - ga) * lo[..., None]
+    shape = lambda x: x.reshape((c, 2) + x.shape[1:])
+    return g_best, tuple(shape(x) for x in state), tuple(shape(x) for x in hit)
 
 
-def _contiguous_run(member: np.ndarray) -> int:
-    """First corner (0..3) of the run that the member corners make around the cell, or -1 if they
-    are not one run (two opposite corners) or are all four."""
-    on = [bool(v) for v in member]
-    n = sum(on)
-    if n == 0 or n == 4:
-        return -1
-    for s in range(4):
-        if on[s] and not on[(s - 1) % 4] and all(on[(s + j) % 4] for j in range(n)):
-            return s
-    return -1
-
-
-def _chain_hits(view, band, level, ij, code, b, lead, tri, p, nrm, tol):
+def _chain_hits(view, band, level, ij, code, b, lead_p, lead_n, lead_tri, tol):
     """Trace rays launched through the fractional grid points ij [N, 2] of `band` at `level` along
-    the interaction codes `code` [N] to their bounce-b hits; returns the hit points [N, 3], incident
-    lengths [N] and whether each hit lies on the surface that the ray `lead` [N] hit."""
+    the interaction codes `code` [N] to their bounce-b hits. Returns their state before that hit
+    (origin, direction, length, field, first reflection point), the hit (point, incident length,
+    normal, cos, triangle) and whether it lies on the surface of the lead hit (point lead_p,
+    normal lead_n, triangle lead_tri)."""
     tab, st = view.tab, view.settings
     n = len(ij)
     dirs_s = band.directions(level, ij[:, 0], ij[:, 1])
     org = np.broadcast_to(view.eye, (n, 3)).copy()
     dirs = dirs_s @ view.rot.T
     length = np.zeros(n)
-    field = np.zeros((n, 3), np.complex128)
+    field = (view.rig.antenna.polarization(dirs_s) @ view.rot.T).astype(np.complex128)
+    first = np.full((n, 3), np.nan)
     alive = np.arange(n)
-    out_p = np.zeros((n, 3))
-    out_l = np.zeros(n)
+    s_org, s_dirs, s_len = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n)
+    s_field, s_first = np.zeros((n, 3), complex), np.full((n, 3), np.nan)
+    h_p, h_l, h_n, h_c, h_t = np.zeros((n, 3)), np.zeros(n), np.zeros((n, 3)), np.zeros(n), np.zeros(n, np.int64)
     on = np.zeros(n, bool)
+    nrefl = np.zeros(n, np.int64)
     for i in range(1, b + 1):
         if not len(alive):
             break
@@ -774,50 +935,45 @@ def _chain_hits(view, band, level, ij, code, b, lead, tri, p, nrm, tol):
         v, th, hp, hn, hc = kern.hits(prim, org, dirs, tab.v0, tab.normals)
         tr = np.where(v, prim, 0)
         if i == b:
-            ld = lead[alive]
-            same = (v & (tab.obj[tr] == tab.obj[tri[ld]]) & (tab.mat[tr] == tab.mat[tri[ld]])
-                    & (np.einsum("ij,ij->i", hn, nrm[ld]) > math.cos(math.radians(45.0)))
-                    & (np.abs(np.einsum("ij,ij->i", hp - p[ld], nrm[ld])) <= tol))
-            out_p[alive], out_l[alive], on[alive] = hp, length + th, same
+            lt = lead_tri[alive]
+            same = (v & (tab.obj[tr] == tab.obj[lt]) & (tab.mat[tr] == tab.mat[lt])
+                    & (np.einsum("ij,ij->i", hn, lead_n[alive]) > math.cos(math.radians(45.0)))
+                    & (np.abs(np.einsum("ij,ij->i", hp - lead_p[alive], lead_n[alive])) <= tol))
+            s_org[alive], s_dirs[alive], s_len[alive], s_field[alive], s_first[alive] = org, dirs, length, field, first
+            h_p[alive], h_l[alive], h_n[alive], h_c[alive], h_t[alive] = hp, length + th, hn, hc, tr
+            on[alive] = same
             break
         keep = np.nonzero(v)[0]
         branch = (code[alive[keep]] >> (b - 1 - i)) & 1
+        starts = (branch == 0) & (nrefl[alive[keep]] == 0)
+        first = np.where(starts[:, None], hp[keep], first[keep])
+        nrefl[alive[keep]] += branch == 0
         alive = alive[keep]
         org, dirs, length, field = kern.spawn(keep, branch, org, dirs, length, field, th, hp, hn, hc, tr, tab.mat,
                                               tab.eps, tab.thickness, tab.rms, view.k, st.offset_m)
-    return out_p, out_l, on
+    return (s_org, s_dirs, s_len, s_field, s_first), (h_p, h_l, h_n, h_c, h_t), on
 
 
-def _same_surface(a, b, valid, tri, p, nrm, tri_obj, tri_mat, tol) -> bool:
-    return bool(valid[a] and valid[b] and tri_obj[tri[a]] == tri_obj[tri[b]] and tri_mat[tri[a]] == tri_mat[tri[b]]
-                and float(nrm[a] @ nrm[b]) > math.cos(math.radians(45.0))
-                and abs(float((p[b] - p[a]) @ nrm[a])) <= tol)
+def _quads_to_polys(tubes, part, ridx, cells, org, dirs, length, field, first_hit) -> _Polys:
+    """Finest-level tubes across a boundary as polygon tubes of their four corner rays."""
+    v = MAX_VERTICES
+    n = len(part)
+    r4 = ridx[part]
+    g = np.zeros((n, v, 2))
+    g[:, :4] = cells[tubes.cell[part]][:, None, :] + _CORNERS[None]
+    pad = lambda x: np.concatenate([x[r4], np.zeros((n, v - 4) + x.shape[1:], x.dtype)], axis=1)
+    first = pad(first_hit)
+    first[:, 4:] = np.nan
+    return _Polys(tubes.cell[part], tubes.code[part], tubes.src[part], tubes.nv[part], np.full(n, 4, np.int64), g,
+                  pad(org), pad(dirs), pad(length), pad(field), first)
 
 
-def _clusters(r4, valid, tri, p, nrm, tri_obj, tri_mat, ret, tol):
-    """Surfaces among the corners of boundary tubes: for every group of corners that hit one
-    surface (object, material, plane) with one return-leg class, its tube row, its leading corner
-    ray and the membership [4] of the tube's corners in it."""
-    rows, leads, members = [], [], []
-    for i, rr in enumerate(r4):
-        used = [False] * 4
-        for j in range(4):
-            a = rr[j]
-            if used[j] or a < 0 or not valid[a] or ret[a] == kern.RET_BLOCKED:
-                continue
-            mem = [0.0] * 4
-            mem[j] = 1.0
-            used[j] = True
-            for m in range(j + 1, 4):
-                c = rr[m]
-                if not used[m] and c >= 0 and ret[c] == ret[a] and _same_surface(a, c, valid, tri, p, nrm, tri_obj,
-                                                                                   tri_mat, tol):
-                    used[m] = True
-                    mem[m] = 1.0
-            rows.append(i)
-            leads.append(a)
-            members.append(mem)
-    return np.array(rows, np.int64), np.array(leads, np.int64), np.array(members, np.float64).reshape(-1, 4)
+def _quad_hits_as_poly(part, ridx, valid, t, p, nrm, cos, tri, ret) -> _PolyHits:
+    v = MAX_VERTICES
+    r4 = ridx[part]
+    pad = lambda x, fill: np.concatenate([x[r4], np.full((len(part), v - 4) + x.shape[1:], fill, x.dtype)], axis=1)
+    return _PolyHits(pad(valid, False), pad(t, 0.0), pad(p, 0.0), pad(nrm, 0.0), pad(cos, 0.0), pad(tri, 0),
+                     pad(ret, kern.RET_BLOCKED))
 
 
 def _children(cells: np.ndarray) -> np.ndarray:

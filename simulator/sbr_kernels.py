@@ -723,3 +723,82 @@ def subcell_terms(pts, lin, src, eye, k, nsub, vertex_form, inner, split, nq, ba
                             t_p[r, x] = 0.5 * (sp[qa, x] + sp[qb, x])
                         t_l[r] = 0.5 * (sl[qa] + sl[qb])
     return integral, centre, lin_ref, out_t[:n], t_p[:n], t_l[:n], out_c[:n]
+
+
+@njit(nogil=True, cache=True)
+def _same_surface(valid, tri, p, nrm, ret, tri_obj, tri_mat, tol, cos_loose, i, a, b):
+    """Whether vertices a and b of polygon i hit one surface: object, material, return-leg class,
+    normals within acos(cos_loose) and b within tol (or 5 % of their distance) of a's plane."""
+    if not (valid[i, a] and valid[i, b]):
+        return False
+    ta, tb = tri[i, a], tri[i, b]
+    if tri_obj[ta] != tri_obj[tb] or tri_mat[ta] != tri_mat[tb] or ret[i, a] != ret[i, b]:
+        return False
+    if nrm[i, a, 0] * nrm[i, b, 0] + nrm[i, a, 1] * nrm[i, b, 1] + nrm[i, a, 2] * nrm[i, b, 2] < cos_loose:
+        return False
+    d0, d1, d2 = p[i, b, 0] - p[i, a, 0], p[i, b, 1] - p[i, a, 1], p[i, b, 2] - p[i, a, 2]
+    off = abs(d0 * nrm[i, a, 0] + d1 * nrm[i, a, 1] + d2 * nrm[i, a, 2])
+    return off <= max(tol, 0.05 * math.sqrt(d0 * d0 + d1 * d1 + d2 * d2))
+
+
+@njit(nogil=True, cache=True)
+def polygon_runs(nvert, valid, tri, p, nrm, ret, tri_obj, tri_mat, tol, cos_loose):
+    """The runs of consecutive vertices (cyclic order) of each polygon that hit one surface, leaving
+    out vertices that missed or whose return leg is blocked. Returns (polygon, first vertex, run
+    length, whole) per run; `whole`: the run is the whole polygon."""
+    n = nvert.shape[0]
+    vmax = valid.shape[1]
+    cap = n * vmax
+    r_poly = np.empty(cap, np.int64)
+    r_start = np.empty(cap, np.int64)
+    r_len = np.empty(cap, np.int64)
+    r_whole = np.empty(cap, np.bool_)
+    link = np.zeros(vmax, np.bool_)
+    m = 0
+    for i in range(n):
+        nv = nvert[i]
+        for j in range(nv):
+            link[j] = (ret[i, j] != RET_BLOCKED and ret[i, (j + 1) % nv] != RET_BLOCKED
+                       and _same_surface(valid, tri, p, nrm, ret, tri_obj, tri_mat, tol, cos_loose, i, j, (j + 1) % nv))
+        all_linked = True
+        for j in range(nv):
+            if not link[j]:
+                all_linked = False
+        if all_linked:
+            r_poly[m], r_start[m], r_len[m], r_whole[m] = i, 0, nv, True
+            m += 1
+            continue
+        # start scanning just after a break in the chain of links
+        s0 = 0
+        for j in range(nv):
+            if not link[(j - 1) % nv]:
+                s0 = j
+                break
+        j = 0
+        while j < nv:
+            a = (s0 + j) % nv
+            if not valid[i, a] or ret[i, a] == RET_BLOCKED:
+                j += 1
+                continue
+            length = 1
+            while j + length < nv and link[(a + length - 1) % nv]:
+                length += 1
+            r_poly[m], r_start[m], r_len[m], r_whole[m] = i, a, length, False
+            m += 1
+            j += length
+    return r_poly[:m], r_start[:m], r_len[:m], r_whole[:m]
+
+
+@njit(nogil=True, cache=True)
+def polygon_areas(pts, nvert):
+    """Areas of planar convex polygons pts [P, V, 3] (first nvert vertices) by their fans."""
+    n = nvert.shape[0]
+    out = np.zeros(n)
+    for i in range(n):
+        for j in range(1, nvert[i] - 1):
+            a0, a1, a2 = pts[i, j, 0] - pts[i, 0, 0], pts[i, j, 1] - pts[i, 0, 1], pts[i, j, 2] - pts[i, 0, 2]
+            b0, b1, b2 = (pts[i, j + 1, 0] - pts[i, 0, 0], pts[i, j + 1, 1] - pts[i, 0, 1],
+                          pts[i, j + 1, 2] - pts[i, 0, 2])
+            x0, x1, x2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+            out[i] += 0.5 * math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    return out
