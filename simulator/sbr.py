@@ -418,13 +418,19 @@ class _Emitter:
         dif = inside & (np.abs(a_d) ** 2 * norm >= view.floor_amp ** 2)
         slab_bit = np.where(slab, KIND_SLAB, 0).astype(np.uint8)
         bounces = (nv + 1).astype(np.int8)
-        twin = dif & (nv >= 1)  # the reciprocal path: diffuse at the last point, then the chain back
-        rows = [np.nonzero(po)[0], np.nonzero(dif)[0], np.nonzero(twin)[0]]
-        f = np.concatenate([first[rows[0]], first[rows[1]], point[rows[2]]])
-        last = np.concatenate([point[rows[0]], point[rows[1]], first[rows[2]]])
-        amp = np.concatenate([a_po[rows[0]], a_d[rows[1]], a_d[rows[2]]])
-        kind = np.concatenate([KIND_PO | slab_bit[rows[0]], KIND_DIFFUSE | slab_bit[rows[1]],
-                               KIND_DIFFUSE | slab_bit[rows[2]]]).astype(np.uint8)
+        # reciprocity: a diffuse end gets its twin (diffuse first, then the same chain back); a
+        # specular chain's PO estimate is shared half and half with its reversed path, whose own
+        # (GO on the other surfaces, PO on the first) estimate does the same, so each ordering of
+        # a multi-bounce pair carries the mean of the two estimates
+        multi = po & (nv >= 1)
+        half = np.where(multi, 0.5, 1.0)
+        twin = dif & (nv >= 1)
+        rows = [np.nonzero(po)[0], np.nonzero(multi)[0], np.nonzero(dif)[0], np.nonzero(twin)[0]]
+        f = np.concatenate([first[rows[0]], point[rows[1]], first[rows[2]], point[rows[3]]])
+        last = np.concatenate([point[rows[0]], first[rows[1]], point[rows[2]], first[rows[3]]])
+        amp = np.concatenate([a_po[rows[0]] * half[rows[0]], 0.5 * a_po[rows[1]], a_d[rows[2]], a_d[rows[3]]])
+        kind = np.concatenate([KIND_PO | slab_bit[rows[0]], KIND_PO | slab_bit[rows[1]], KIND_DIFFUSE | slab_bit[rows[2]],
+                               KIND_DIFFUSE | slab_bit[rows[3]]]).astype(np.uint8)
         idx = np.concatenate(rows)
         return PathSet(transform_points(view.w2s, f), transform_points(view.w2s, last), interior[idx], amp, obj[idx],
                        local[idx], bounces[idx], kind)
