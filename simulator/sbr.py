@@ -327,7 +327,8 @@ def _glass_return(view: _View, cen: np.ndarray, vecs: list[np.ndarray]) -> None:
     w = view.eye - cen
     dist = np.linalg.norm(w, axis=1)
     w /= dist[:, None]
-    org, left, live = cen.copy(), dist.copy(), np.arange(len(cen))
+    # leave the footprint's own surface toward the radar (the radar is on its lit side)
+    org, left, live = cen + off * w, dist - off, np.arange(len(cen))
     for _ in range(4):
         if not len(live):
             return
