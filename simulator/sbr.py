@@ -248,6 +248,7 @@ class _View:
     rx_peak: float
     speckle_seed: np.uint64
     threads: int
+    scene: Scene | None = None
 
 
 def _threads() -> int:
@@ -1009,7 +1010,7 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
                  np.ascontiguousarray(pose[:3, :3]), invert_pose(pose), 2.0 * math.pi / lam, lam,
                  2.0 * (settings.max_range_m or rig.chirp.max_range_m), math.sqrt(floor_w),
                  10.0 ** (rig.antenna.tx_gain_dbi / 10.0), 10.0 ** (rig.antenna.rx_gain_dbi / 10.0),
-                 np.uint64(scene.speckle_seed & 0xFFFFFFFFFFFFFFFF), _threads())
+                 np.uint64(scene.speckle_seed & 0xFFFFFFFFFFFFFFFF), _threads(), scene)
     parts = []
     for band in fan_bands(settings):
         cells = band.cells()

@@ -106,7 +106,7 @@ def make_wall(object_id: int, start_xy, end_xy, height_m: float, material: str =
     return SceneObject(object_id, name, (part,), pose, role="wall")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class TriangleSoup:
     """World-frame triangles of a whole scene, one row per triangle."""
 
