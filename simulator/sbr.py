@@ -984,6 +984,44 @@ def _quad_hits_as_poly(part, ridx, valid, t, p, nrm, cos, tri, ret) -> _PolyHits
                      pad(ret, kern.RET_BLOCKED))
 
 
+#: objects smaller than this radius are looked for: tubes wider than a quarter of it that may see
+#: one are split before tracing (a corner reflector smaller than a tube falls between its corners)
+SMALL_OBJECT_M = 0.5
+#: ... down to a quarter of its angular radius, at most this many levels
+SMALL_OBJECT_LEVELS = 6
+
+
+def _small_objects(view: _View) -> np.ndarray:
+    """[K, 5] (sensor-frame unit direction, angular radius, radius) of the scene's small objects."""
+    rows = []
+    for o in view.scene.objects:
+        tri = o.world_triangles().reshape(-1, 3)
+        lo, hi = tri.min(axis=0), tri.max(axis=0)
+        centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
+        dist = float(np.linalg.norm(centre - view.eye))
+        if radius >= SMALL_OBJECT_M or dist <= radius:
+            continue
+        d = (centre - view.eye) @ view.rot / dist
+        rows.append([*d, math.asin(radius / dist), radius / dist])
+    return np.array(rows).reshape(-1, 5)
+
+
+def _too_coarse(band: Band, level: int, cells: np.ndarray, small: np.ndarray) -> np.ndarray | None:
+    """Cells that may see a small object and are wider (in angle) than a quarter of its angular
+    radius."""
+    if not len(small) or not len(cells):
+        return None
+    cell = max(band.d_az, band.d_el) / (1 << level)
+    centre = band.directions(level, cells[:, 0] + 0.5, cells[:, 1] + 0.5)
+    out = np.zeros(len(cells), bool)
+    for d0, d1, d2, ang, rel in small:
+        if cell <= 0.25 * rel:
+            continue
+        near = centre @ np.array([d0, d1, d2]) >= math.cos(ang + cell)
+        out |= near
+    return out
+
+
 def _children(cells: np.ndarray) -> np.ndarray:
     """The four sub-cells of each cell [C, 2] at the next level."""
     return (2 * cells[:, None, :] + _CORNERS[None]).reshape(-1, 2)
@@ -1012,11 +1050,22 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
                  10.0 ** (rig.antenna.tx_gain_dbi / 10.0), 10.0 ** (rig.antenna.rx_gain_dbi / 10.0),
                  np.uint64(scene.speckle_seed & 0xFFFFFFFFFFFFFFFF), _threads(), scene)
     parts = []
+    small = _small_objects(view)
     for band in fan_bands(settings):
         cells = band.cells()
-        for level in range(settings.refine_levels + 1):
-            paths, cells = _trace_level(view, band, level, cells)
+        for level in range(max(settings.refine_levels, SMALL_OBJECT_LEVELS) + 1):
+            forced = _too_coarse(band, level, cells, small) if level < SMALL_OBJECT_LEVELS else None
+            if forced is not None and forced.any():
+                ahead, cells = cells[forced], cells[~forced]
+            else:
+                ahead = cells[:0]
+            if level > settings.refine_levels:  # only cells split for small objects get this far
+                paths, refine = _trace_level(view, band, level, cells) if len(cells) else (PathSet.empty(), cells)
+                refine = cells[:0]
+            else:
+                paths, refine = _trace_level(view, band, level, cells)
             parts.append(paths)
+            cells = np.concatenate([ahead, refine])
             if not len(cells):
                 break
             cells = _children(cells)
