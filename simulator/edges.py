@@ -260,8 +260,7 @@ def edge_paths(view) -> PathSet:
     rows += [sp_, sp_]
     points = np.concatenate(pts)
     rows = np.concatenate(rows)
-    from .geometry import transform_points
-    p_s = transform_points(view.w2s, points)
+    p_s = points - view.eye  # the tracer's merging frame: origin at the radar, world axes
     # the end terms keep each end's own phase; the middle term's phase is the middle's
     n = len(points)
     return PathSet(p_s, p_s, np.zeros(n), np.concatenate(amps), edges.obj[e][sel][rows], edges.tri[e][sel][rows],

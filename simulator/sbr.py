@@ -434,8 +434,9 @@ class _Emitter:
         kind = np.concatenate([KIND_PO | slab_bit[rows[0]], KIND_PO | slab_bit[rows[1]], KIND_DIFFUSE | slab_bit[rows[2]],
                                KIND_DIFFUSE | slab_bit[rows[3]]]).astype(np.uint8)
         idx = np.concatenate(rows)
-        return PathSet(transform_points(view.w2s, f), transform_points(view.w2s, last), interior[idx], amp, obj[idx],
-                       local[idx], bounces[idx], kind)
+        # the radar's frame up to its rotation (origin at the radar, world axes); trace_paths turns
+        # the merged paths into the sensor frame
+        return PathSet(f - view.eye, last - view.eye, interior[idx], amp, obj[idx], local[idx], bounces[idx], kind)
 
 
 #: a footprint whose corner phases spread over more than this [rad] is written as terms at its
@@ -1075,5 +1076,8 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
     paths = compact(PathSet.concat(parts), lam)
     if settings.prune_db is not None:
         paths = prune(paths, noise_w * 10.0 ** (settings.prune_db / 10.0))
+    rot = view.rot  # world -> sensor of a direction: v @ rot
+    paths = PathSet(paths.first_m @ rot, paths.last_m @ rot, paths.interior_m, paths.amplitude, paths.object_id,
+                    paths.triangle_id, paths.bounces, paths.kind)
     log.debug("traced %d paths", len(paths))
     return paths

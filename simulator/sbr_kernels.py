@@ -440,6 +440,8 @@ def plane_points(corner, org, dirs, L, pt, nr):
 
 #: term kinds of `footprint_terms`
 TERM_VERTEX, TERM_EDGE, TERM_CENTROID = 0, 1, 2
+#: most sub-cells per footprint edge `subcell_terms` takes
+MAX_SUB = 8
 
 
 @njit(nogil=True, cache=True)
@@ -629,12 +631,16 @@ def subcell_terms(pts, lin, src, eye, k, nsub, vertex_form, inner, split, nq, ba
     out_l = np.zeros(cap)
     t_p = np.zeros((cap, 3))
     t_l = np.zeros(cap)
+    out_g = np.full(cap, -1, np.int64)
+    acc = np.zeros((MAX_SUB + 1) ** 2, np.complex128)
+    acc_at = np.full((MAX_SUB + 1) ** 2, -1, np.int64)
     n = 0
     sp = np.empty((4, 3))
     sl = np.empty(4)
     sph = np.empty(4)
     for i in range(nt):
         m = nsub[i]
+        tube_start = n
         # offset of the corners' incident lengths from the image source's distances
         off = 0.0
         for j in range(4):
@@ -690,6 +696,7 @@ def subcell_terms(pts, lin, src, eye, k, nsub, vertex_form, inner, split, nq, ba
                     t_p[n, 0], t_p[n, 1], t_p[n, 2] = cx, cy, cz
                     t_l[n] = lc
                     out_c[n] = val * cmath.exp(-1j * phc)
+                    out_g[n] = -1
                     n += 1
                     continue
                 start = n
@@ -714,6 +721,7 @@ def subcell_terms(pts, lin, src, eye, k, nsub, vertex_form, inner, split, nq, ba
                         w += 1
                     n = w
                 for r in range(start, n):  # the vertex / edge terms' own points and lengths
+                    out_g[r] = -1
                     if out_kind[r] == TERM_CENTROID:
                         t_p[r] = out_p[r]
                         t_l[r] = out_l[r]
@@ -722,6 +730,34 @@ def subcell_terms(pts, lin, src, eye, k, nsub, vertex_form, inner, split, nq, ba
                         for x in range(3):
                             t_p[r, x] = 0.5 * (sp[qa, x] + sp[qb, x])
                         t_l[r] = 0.5 * (sl[qa] + sl[qb])
+                        if out_kind[r] == TERM_VERTEX:
+                            gu = a + (1 if qa == 1 or qa == 2 else 0)
+                            gv = b + (1 if qa == 2 or qa == 3 else 0)
+                            out_g[r] = gu * (m + 1) + gv
+        if m > 1 and vertex_form[i]:
+            # the sub-cells' terms on one sub-vertex are one term: sum them in place
+            for r in range(tube_start, n):
+                g = out_g[r]
+                if g >= 0:
+                    if acc_at[g] < 0:
+                        acc_at[g] = r
+                        acc[g] = out_c[r]
+                    else:
+                        acc[g] += out_c[r]
+            w = tube_start
+            for r in range(tube_start, n):
+                g = out_g[r]
+                if g >= 0:
+                    if acc_at[g] != r:
+                        continue
+                    out_c[r] = acc[g]
+                    acc_at[g] = -1
+                    acc[g] = 0j
+                out_t[w], out_c[w], out_g[w] = out_t[r], out_c[r], -1
+                t_p[w] = t_p[r]
+                t_l[w] = t_l[r]
+                w += 1
+            n = w
     return integral, centre, lin_ref, out_t[:n], t_p[:n], t_l[:n], out_c[:n]
 
 
