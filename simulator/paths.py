@@ -99,7 +99,8 @@ def _pack3(points: np.ndarray, step: float, bits: int) -> np.ndarray:
 def compact(paths: PathSet, wavelength_m: float, *, cell_m: float = 0.01, length_m: float = 1e-3,
             diffuse_rad: float = np.radians(1.0), diffuse_length_m: float = 0.01) -> PathSet:
     """Merge paths that the radar cannot tell apart, so that IF synthesis costs what the scene
-    needs, not what the ray density made. Paths of one kind, bounce count and object merge when:
+    needs, not what the ray density made. Positions are relative to the radar (any rotation).
+    Paths of one kind, bounce count and object merge when:
     - coherent (PO, edge): their first points and their last points share a `cell_m` cube and
       their lengths a `length_m` bin. The sum is kept exact at the sweep centre (each amplitude
       is turned to the merged length, the |a|-weighted mean); across the sweep the phase of a
@@ -110,11 +111,10 @@ def compact(paths: PathSet, wavelength_m: float, *, cell_m: float = 0.01, length
       `diffuse_length_m` bin (below a range bin): powers add (the field is random), the phase is
       the strongest member's.
     Positions are weighted means; the merged path keeps the total length; the triangle is the
-    strongest member's."""
+    strongest member's; a path that merges with nothing is kept as it is."""
     n = len(paths)
     if n == 0:
         return paths
-    k = 2.0 * np.pi / wavelength_m
     r1 = np.linalg.norm(paths.first_m, axis=1)
     r2 = np.linalg.norm(paths.last_m, axis=1)
     length = r1 + paths.interior_m + r2
@@ -138,54 +138,18 @@ def compact(paths: PathSet, wavelength_m: float, *, cell_m: float = 0.01, length
     k1o, k2o = k1[order], k2[order]
     start = np.ones(n, bool)
     start[1:] = (k1o[1:] != k1o[:-1]) | (k2o[1:] != k2o[:-1])
-    group = np.cumsum(start) - 1
-    inv = np.empty(n, np.int64)
-    inv[order] = group
-    g = int(group[-1]) + 1
-    if g == n:
+    if start.all():
         return paths
-    amp = paths.amplitude
-    mag = np.abs(amp)
-    w = np.where(diffuse, mag ** 2, mag)
-    wsum = np.bincount(inv, w, g)
-    wsafe = np.where(wsum > 0, wsum, 1.0)
-    cnt = np.bincount(inv, minlength=g)
-
-    def wmean(x):
-        return np.stack([np.bincount(inv, w * x[:, j], g) for j in range(x.shape[1])], axis=1) / wsafe[:, None] \
-            if x.ndim == 2 else np.bincount(inv, w * x, g) / wsafe
-    mean_len = wmean(length)
-    first = wmean(paths.first_m)
-    last = wmean(paths.last_m)
-    # a group of one keeps its path as it is; weights of zero-amplitude members fall back to plain means
-    plain = wsum <= 0
-    if plain.any():
-        first[plain] = np.stack([np.bincount(inv, paths.first_m[:, j], g) for j in range(3)], 1)[plain] / cnt[plain, None]
-        last[plain] = np.stack([np.bincount(inv, paths.last_m[:, j], g) for j in range(3)], 1)[plain] / cnt[plain, None]
-        mean_len[plain] = np.bincount(inv, length, g)[plain] / cnt[plain]
-    turned = amp * np.exp(1j * k * (length - mean_len[inv]))
-    coh = np.bincount(inv, turned.real, g) + 1j * np.bincount(inv, turned.imag, g)
-    strongest = np.full(g, -1, np.int64)
-    best = np.full(g, -1.0)
-    np.maximum.at(best, inv, mag)
-    is_best = mag >= best[inv]
-    strongest[inv[is_best]] = np.nonzero(is_best)[0]
-    gd = np.bincount(inv, diffuse, g) > 0
-    phase = np.exp(1j * np.angle(amp[strongest]))
-    power = np.bincount(inv, mag ** 2, g)
-    merged = np.where(gd, np.sqrt(power) * phase, coh)
-    single = cnt == 1
-    one = strongest  # the member of a single-member group is its strongest
-    merged[single] = amp[one[single]]
-    first[single] = paths.first_m[one[single]]
-    last[single] = paths.last_m[one[single]]
-    mean_len[single] = length[one[single]]
+    from ._compact_kernel import reduce_groups
+    first, last, merged_len, merged, strongest = reduce_groups(
+        order, np.nonzero(start)[0], paths.first_m, paths.last_m, length, paths.amplitude, diffuse,
+        2.0 * np.pi / wavelength_m)
     bounce1 = paths.bounces[strongest] == 1
     # a single-scattering path has first == last: put the merged point at half the merged length
     rr = np.linalg.norm(last, axis=1)
-    last[bounce1] *= (0.5 * mean_len[bounce1] / np.maximum(rr[bounce1], 1e-12))[:, None]
+    last[bounce1] *= (0.5 * merged_len[bounce1] / np.maximum(rr[bounce1], 1e-12))[:, None]
     first[bounce1] = last[bounce1]
-    interior = np.where(bounce1, 0.0, np.maximum(mean_len - np.linalg.norm(first, axis=1)
+    interior = np.where(bounce1, 0.0, np.maximum(merged_len - np.linalg.norm(first, axis=1)
                                                  - np.linalg.norm(last, axis=1), 0.0))
     return PathSet(first, last, interior, merged, paths.object_id[strongest], paths.triangle_id[strongest],
                    paths.bounces[strongest], paths.kind[strongest])
