@@ -765,19 +765,19 @@ def _poly_step(view, em, band, level, cells, polys: _Polys, h: _PolyHits, b: int
     nvert = np.where(r_whole, polys.nvert[r_poly], np.minimum(r_len + 2, v))
     keep_run = r_whole | (r_len + 2 <= v)
     # the run's own vertices (after the entry point when it is cut)
-    for q in range(n_r):
-        if not keep_run[q]:
-            continue
-        i, s0, m = r_poly[q], r_start[q], r_len[q]
-        nv_i = polys.nvert[i]
-        off = 0 if r_whole[q] else 1
-        for j in range(m):
-            src_j = (s0 + j) % nv_i
-            dst = off + j
-            g[q, dst], hp[q, dst], hl[q, dst] = polys.g[i, src_j], h.p[i, src_j], polys.length[i, src_j] + h.t[i, src_j]
-            hn[q, dst], hc[q, dst], htri[q, dst] = h.nrm[i, src_j], h.cos[i, src_j], h.tri[i, src_j]
-            org[q, dst], dirs[q, dst], length[q, dst] = polys.org[i, src_j], polys.dirs[i, src_j], polys.length[i, src_j]
-            field[q, dst], first[q, dst] = polys.field[i, src_j], polys.first[i, src_j]
+    kq = np.nonzero(keep_run)[0]
+    lens = r_len[kq]
+    q_rep = np.repeat(kq, lens)
+    j = np.arange(len(q_rep)) - np.repeat(np.cumsum(lens) - lens, lens)
+    pi_rep = r_poly[q_rep]
+    src_v = (r_start[q_rep] + j) % polys.nvert[pi_rep]
+    dst = np.where(r_whole[q_rep], 0, 1) + j
+    g[q_rep, dst], hp[q_rep, dst] = polys.g[pi_rep, src_v], h.p[pi_rep, src_v]
+    hl[q_rep, dst] = polys.length[pi_rep, src_v] + h.t[pi_rep, src_v]
+    hn[q_rep, dst], hc[q_rep, dst], htri[q_rep, dst] = h.nrm[pi_rep, src_v], h.cos[pi_rep, src_v], h.tri[pi_rep, src_v]
+    org[q_rep, dst], dirs[q_rep, dst] = polys.org[pi_rep, src_v], polys.dirs[pi_rep, src_v]
+    length[q_rep, dst] = polys.length[pi_rep, src_v]
+    field[q_rep, dst], first[q_rep, dst] = polys.field[pi_rep, src_v], polys.first[pi_rep, src_v]
     cut = np.nonzero(keep_run & ~r_whole)[0]
     if len(cut):
         # the two edges where the run ends: (vertex before -> first of the run), (last -> vertex after)
