@@ -60,12 +60,13 @@ def _breakdown(meshes: str, quality: str) -> dict:
 
     import numpy as np
 
-    from rimr.simulator import camera, meshio
-    from rimr.simulator.backends import get_backend
+    from rimr.simulator import camera
+    from rimr.simulator.scene import meshio
+    from rimr.simulator.trace.backends import get_backend
     from rimr.simulator.generate_config import build_config, sample_seed
-    from rimr.simulator.scenarios import ScenarioConfig, build_scene
-    from rimr.simulator.signal import add_thermal_noise, synthesize_if
-    from rimr.simulator.tracer import TraceSettings, trace_paths
+    from rimr.simulator.scene.scenarios import ScenarioConfig, build_scene
+    from rimr.simulator.radar.signal import add_thermal_noise, synthesize_if
+    from rimr.simulator.trace.tracer import TraceSettings, trace_paths
 
     config = build_config([meshes], orientations=1, quality=quality, test_fraction=0.0)
     rig, scen, settings = config.rig, ScenarioConfig(**config.scenario), TraceSettings(**config.trace)

@@ -24,9 +24,9 @@ import torch  # noqa: E402
 
 from rimr.dataset import processing as P  # noqa: E402
 from rimr.dataset import processing_torch as T  # noqa: E402
-from rimr.simulator.paths import PathSet  # noqa: E402
-from rimr.simulator.rig import load_rig  # noqa: E402
-from rimr.simulator.signal import synthesize_if  # noqa: E402
+from rimr.simulator.radar.paths import PathSet  # noqa: E402
+from rimr.simulator.radar.rig import load_rig  # noqa: E402
+from rimr.simulator.radar.signal import synthesize_if  # noqa: E402
 
 
 def random_paths(n: int, seed: int = 0) -> PathSet:
@@ -57,11 +57,11 @@ def car_view_paths() -> tuple[PathSet, str]:
     import dataclasses
     from pathlib import Path
 
-    from rimr.simulator import meshio
-    from rimr.simulator.backends import get_backend
+    from rimr.simulator.scene import meshio
+    from rimr.simulator.trace.backends import get_backend
     from rimr.simulator.generate_config import build_config, sample_seed
-    from rimr.simulator.scenarios import ScenarioConfig, build_scene
-    from rimr.simulator.tracer import TraceSettings, trace_paths
+    from rimr.simulator.scene.scenarios import ScenarioConfig, build_scene
+    from rimr.simulator.trace.tracer import TraceSettings, trace_paths
 
     cars = Path(__file__).resolve().parents[1] / "assets" / "cars"
     config = build_config([str(cars)], orientations=1, quality="default", test_fraction=0.0)

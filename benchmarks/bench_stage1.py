@@ -36,7 +36,7 @@ def make_dataset(root: Path, n_samples: int = 16, n_views: int = 4) -> None:
     import numpy as np
 
     from rimr.dataset.shards import write_manifest, write_shard
-    from rimr.simulator.rig import load_rig
+    from rimr.simulator.radar.rig import load_rig
 
     rig = load_rig("3drimr-2snap")
     rng = np.random.default_rng(0)

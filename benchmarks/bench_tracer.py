@@ -27,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from rimr.simulator.backends import get_backend
-from rimr.simulator.backends.mitsuba import mitsuba_unavailable_reason
-from rimr.simulator.meshio import list_meshes, load_mesh
-from rimr.simulator.rig import load_rig
-from rimr.simulator.scenarios import build_scene, load_scenario
-from rimr.simulator import tracer
-from rimr.simulator.tracer import TraceSettings, trace_paths, trace_settings
+from rimr.simulator.trace.backends import get_backend
+from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
+from rimr.simulator.scene.meshio import list_meshes, load_mesh
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.scene.scenarios import build_scene, load_scenario
+from rimr.simulator.trace import tracer
+from rimr.simulator.trace.tracer import TraceSettings, trace_paths, trace_settings
 
 
 class Recorder:
@@ -262,7 +262,7 @@ def main(argv=None) -> int:
 
 
 def _tiny_scene():
-    from rimr.simulator.scene import Scene, SceneObject, box_part
+    from rimr.simulator.scene.scene import Scene, SceneObject, box_part
     return Scene((SceneObject(0, "b", (box_part("b", (1, 1, 1), "metal"),)),))
 
 

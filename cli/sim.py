@@ -15,7 +15,7 @@ def cli() -> None:
 @cli.command("rigs")
 def rigs_command() -> None:
     """List the rig presets and their key figures."""
-    from rimr.simulator.rig import load_rig, rig_presets
+    from rimr.simulator.radar.rig import load_rig, rig_presets
 
     for name in rig_presets():
         rig = load_rig(name)

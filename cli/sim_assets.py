@@ -72,7 +72,7 @@ def write_files(out: Path, files: dict[str, bytes]) -> None:
 def car_files(count: int, seed: int, types: list[str], command: str) -> dict[str, bytes]:
     """{file name: bytes} for `count` cars cycling through `types` plus their sidecar. Car i is
     `make_car(types[i % len(types)], seed=[seed, i])`; named by type when each type appears once."""
-    from rimr.simulator.cars import DEFAULT_MATERIAL, PART_MATERIALS, glb_bytes, make_car
+    from rimr.simulator.scene.cars import DEFAULT_MATERIAL, PART_MATERIALS, glb_bytes, make_car
 
     if count < 1:
         raise RimrError(f"--count must be >= 1, got {count}")
@@ -89,19 +89,19 @@ def car_files(count: int, seed: int, types: list[str], command: str) -> dict[str
                        f"{s['wheelbase_m']:.3f} m, wheels r {s['wheel_radius_m']:.3f} m")
         entries[name] = {"file": f"{name}.glb", "category": car_type, "scale_to_m": 1.0, "up": "z",
                          "forward": "x", "material": DEFAULT_MATERIAL, "materials": dict(PART_MATERIALS)}
-    header = (f"Procedural cars made by rimr's own generator (simulator/cars.py) with\n  {command}\n"
+    header = (f"Procedural cars made by rimr's own generator (simulator/scene/cars.py) with\n  {command}\n"
               "Car frame: x forward, y left, z up, centred in x/y, wheels on z = 0; part names say the material.")
     files[SIDECAR] = sidecar_text(header, entries, notes).encode()
     return files
 
 
 def lbox_files(command: str) -> dict[str, bytes]:
-    from rimr.simulator.cars import glb_bytes
-    from rimr.simulator.lbox import LBOX_MATERIAL, make_lbox
+    from rimr.simulator.scene.cars import glb_bytes
+    from rimr.simulator.scene.lbox import LBOX_MATERIAL, make_lbox
 
     entry = {"file": "lbox.glb", "category": "lbox", "scale_to_m": 1.0, "up": "z", "forward": "x",
              "material": LBOX_MATERIAL}
-    header = (f"The 3DRIMR L-shaped box (0.95 x 0.73 x 0.59 m, cardboard) made by simulator/lbox.py with\n"
+    header = (f"The 3DRIMR L-shaped box (0.95 x 0.73 x 0.59 m, cardboard) made by simulator/scene/lbox.py with\n"
               f"  {command}")
     return {"lbox.glb": glb_bytes(make_lbox()), SIDECAR: sidecar_text(header, {"lbox": entry}).encode()}
 
@@ -120,7 +120,7 @@ def assets() -> None:
 @click.option("--overwrite", is_flag=True, help="replace the meshes in a non-empty folder")
 def cars_command(count: int, seed: int, out: Path, types_: str | None, overwrite: bool) -> None:
     """Write COUNT procedural cars (cycling through the types) and their sidecar to OUT."""
-    from rimr.simulator.cars import car_types
+    from rimr.simulator.scene.cars import car_types
 
     if count < 1:
         raise RimrError(f"--count must be >= 1, got {count}")

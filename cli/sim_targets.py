@@ -29,8 +29,8 @@ def _refine(values: np.ndarray, i: int, axis: np.ndarray) -> float:
 
 def simulate_targets(targets, rig, *, seed: int, noise: bool, adc: bool) -> np.ndarray:
     """IF samples complex64 [A, N] of point targets through the receiver model."""
-    from rimr.simulator.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
-    from rimr.simulator.targets import point_targets
+    from rimr.simulator.radar.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
+    from rimr.simulator.radar.targets import point_targets
 
     x = synthesize_if(point_targets(targets, rig), rig)
     if noise:
@@ -56,11 +56,11 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
     """Simulate point targets and write a radar-only dataset folder (shard format, DESIGN.md 4)."""
     from rimr.dataset.processing import azimuth_sines, elevation_sines, radar_cube, range_axis_m
     from rimr.dataset.shards import write_manifest, write_shard
-    from rimr.simulator.dca1000 import write_capture
+    from rimr.simulator.radar.dca1000 import write_capture
     from rimr.simulator.generate import _code_revision, _package_version
-    from rimr.simulator.rig import load_rig
-    from rimr.simulator.signal import thermal_noise_power_w
-    from rimr.simulator.targets import PointTarget, check_in_range, received_power_w
+    from rimr.simulator.radar.rig import load_rig
+    from rimr.simulator.radar.signal import thermal_noise_power_w
+    from rimr.simulator.radar.targets import PointTarget, check_in_range, received_power_w
     from rimr.simulator.geometry import spherical_to_sensor
 
     targets = [PointTarget.parse(s) for s in target_specs]

@@ -35,11 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rimr.simulator.dca1000 import read_capture, write_capture
+from rimr.simulator.radar.dca1000 import read_capture, write_capture
 from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import look_at
-from rimr.simulator.rig import Rig, load_rig
-from rimr.simulator.textfiles import read_toml
+from rimr.simulator.radar.rig import Rig, load_rig
+from rimr.simulator.files import read_toml
 
 from .shards import open_dataset, write_manifest, write_shard
 

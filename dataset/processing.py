@@ -27,7 +27,7 @@ import numpy as np
 from scipy import ndimage
 
 from rimr.simulator.constants import SPEED_OF_LIGHT_M_PER_S
-from rimr.simulator.rig import Rig
+from rimr.simulator.radar.rig import Rig
 
 
 def make_window(name: str, n: int) -> np.ndarray:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from rimr.simulator.rig import Rig
+from rimr.simulator.radar.rig import Rig
 
 from . import processing as _np
 

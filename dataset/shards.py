@@ -326,7 +326,7 @@ class ShardDataset:
     def rig(self):
         """The rig of the data (`Rig.from_json` of the shard attribute)."""
         if self._rig is None:
-            from rimr.simulator.rig import Rig
+            from rimr.simulator.radar.rig import Rig
             self._rig = Rig.from_json(self.attrs["rig"], source=f"{self.shard_files[0]} attrs rig")
         return self._rig
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from rimr.dataset.processing import azimuth_sines, cfar_points, elevation_sines
-from rimr.simulator.rig import Rig
+from rimr.simulator.radar.rig import Rig
 
 
 def cell_size_cosines(rig: Rig) -> tuple[float, float]:

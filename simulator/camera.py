@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from .backends import RayCaster, get_backend
+from .trace.backends import RayCaster, get_backend
 from .errors import RimrError
 from .geometry import transform_points
-from .rig import Rig
-from .scene import Scene, SceneObject
+from .radar.rig import Rig
+from .scene.scene import Scene, SceneObject
 
 
 def pixel_rays(intrinsics: np.ndarray, height: int, width: int) -> np.ndarray:

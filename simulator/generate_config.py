@@ -19,7 +19,7 @@ import numpy as np
 from .errors import RimrError
 
 
-#: quality names = trace presets (ray spacing, bounces) in simulator.tracer.TRACE_PRESETS
+#: quality names = trace presets (ray spacing, bounces) in simulator.trace.tracer.TRACE_PRESETS
 QUALITIES = ("draft", "default", "high")
 #: split presets: name -> (train orientations, test orientations) per mesh
 SPLIT_PRESETS = {"paper": (300, 200)}
@@ -94,12 +94,12 @@ class GenerateConfig:
 
     @property
     def rig(self):
-        from .rig import Rig
+        from .radar.rig import Rig
         return Rig.from_json(self.rig_json)
 
     @property
     def sar_rig(self):
-        from .rig import Rig
+        from .radar.rig import Rig
         return None if self.sar_rig_json is None else Rig.from_json(self.sar_rig_json)
 
     @property
@@ -159,7 +159,7 @@ def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None
     With `check`, every mesh is loaded once here, so a bad file, wrong units (the loader's size check)
     or an unknown material stops the run before anything is written.
     """
-    from . import meshio
+    from .scene import meshio
 
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     files: list[Path] = []
@@ -198,7 +198,7 @@ def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None
 
 def _views_override(rig, views: int | None):
     """The rig with `views` radar+camera pairs (a square layout becomes the equivalent ring)."""
-    from .rig import Rig
+    from .radar.rig import Rig
 
     if views is None or views == rig.views.count:
         return rig
@@ -217,7 +217,7 @@ def _views_override(rig, views: int | None):
 def sar_reference_rig(rig):
     """The full-scale 24 x 64 SAR array of the 3drimr-sar preset on the input rig's chirp, camera,
     views and receiver: the reference beside the 2-snapshot input."""
-    from .rig import Rig, load_rig
+    from .radar.rig import Rig, load_rig
 
     sar = load_rig("3drimr-sar").to_dict()
     d = rig.to_dict()
@@ -234,9 +234,9 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
     """Resolve and check every input of a generate run (meshes, rig, scenario, quality, split)."""
     import dataclasses
 
-    from .rig import load_rig
-    from .scenarios import load_scenario
-    from .tracer import trace_settings
+    from .radar.rig import load_rig
+    from .scene.scenarios import load_scenario
+    from .trace.tracer import trace_settings
 
     if quality not in QUALITIES:
         raise RimrError(f"generate: --quality must be one of {', '.join(QUALITIES)}, got {quality!r}")

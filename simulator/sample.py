@@ -39,11 +39,12 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
     """The per-sample simulation for `config` (g -> arrays); see the module docstring."""
     from rimr.dataset import processing
 
-    from . import camera, meshio
-    from .backends import get_backend
-    from .scenarios import ScenarioConfig, build_scene
-    from .signal import add_thermal_noise, synthesize_if, thermal_noise_power_w
-    from .tracer import TraceSettings, trace_paths
+    from . import camera
+    from .scene import meshio
+    from .trace.backends import get_backend
+    from .scene.scenarios import ScenarioConfig, build_scene
+    from .radar.signal import add_thermal_noise, synthesize_if, thermal_noise_power_w
+    from .trace.tracer import TraceSettings, trace_paths
 
     rig = config.rig
     sar_rig = config.sar_rig

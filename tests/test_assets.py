@@ -12,10 +12,10 @@ import trimesh
 from click.testing import CliRunner
 
 from rimr.cli.sim import cli, main
-from rimr.simulator.cars import CAR_TYPES, car_types, glb_bytes, make_car
+from rimr.simulator.scene.cars import CAR_TYPES, car_types, glb_bytes, make_car
 from rimr.simulator.errors import RimrError
-from rimr.simulator.lbox import LBOX_SIZE_M, make_flag_robot, make_lbox
-from rimr.simulator.meshio import load_mesh, read_sidecar
+from rimr.simulator.scene.lbox import LBOX_SIZE_M, make_flag_robot, make_lbox
+from rimr.simulator.scene.meshio import load_mesh, read_sidecar
 
 REPO = Path(__file__).resolve().parents[1]
 

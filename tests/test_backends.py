@@ -4,12 +4,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rimr.simulator.backends import get_backend, resolve_caster
-from rimr.simulator.backends.embree import EmbreeBackend
-from rimr.simulator.backends.mitsuba import mitsuba_unavailable_reason
+from rimr.simulator.trace.backends import get_backend, resolve_caster
+from rimr.simulator.trace.backends.embree import EmbreeBackend
+from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
 from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import yaw_pose
-from rimr.simulator.scene import Scene, SceneObject, box_part, make_ground
+from rimr.simulator.scene.scene import Scene, SceneObject, box_part, make_ground
 
 CARS = Path("/work/shared/meshes/cars")
 
@@ -17,7 +17,7 @@ CARS = Path("/work/shared/meshes/cars")
 def _scene() -> Scene:
     """A third-party car on the ground when the shared meshes are here, else boxes on the ground."""
     if (CARS / "SUV.glb").is_file():
-        from rimr.simulator.meshio import load_mesh
+        from rimr.simulator.scene.meshio import load_mesh
         car = SceneObject.from_asset(load_mesh(CARS / "SUV.glb"), 0, yaw_pose(0.4))
     else:
         car = SceneObject(0, "boxes", (box_part("a", (4, 1.8, 1.2), "metal", (0, 0, 0.8)),
@@ -57,7 +57,7 @@ def test_backend_registry():
     with pytest.raises(KeyError, match="embree"):
         get_backend("optix")
     assert get_backend("embree").name == "embree"
-    from rimr.simulator.backends.mitsuba import gpu_available
+    from rimr.simulator.trace.backends.mitsuba import gpu_available
     assert get_backend("auto").name == ("mitsuba" if gpu_available() else "embree")
     scene = _scene()
     caster = get_backend("embree").build(scene)
@@ -89,8 +89,8 @@ def test_embree_and_mitsuba_agree():
                     f"{mitsuba_unavailable_reason()}")
 def test_tracer_gives_the_same_paths_with_both_backends():
     from rimr.simulator.geometry import look_at
-    from rimr.simulator.rig import load_rig
-    from rimr.simulator.tracer import TraceSettings, trace_paths
+    from rimr.simulator.radar.rig import load_rig
+    from rimr.simulator.trace.tracer import TraceSettings, trace_paths
     scene = _scene()
     rig = load_rig("iwr6843isk")
     pose = look_at([5.0, 0.0, 1.25], [0, 0, 1.25])
@@ -105,8 +105,8 @@ def test_tracer_gives_the_same_paths_with_both_backends():
 def test_tracer_works_in_a_forked_child_after_the_parent_traced():
     import multiprocessing as mp
     from rimr.simulator.geometry import look_at
-    from rimr.simulator.rig import load_rig
-    from rimr.simulator.tracer import TraceSettings, trace_paths
+    from rimr.simulator.radar.rig import load_rig
+    from rimr.simulator.trace.tracer import TraceSettings, trace_paths
     scene = _scene()
     rig = load_rig("iwr6843isk")
     pose = look_at([5.0, 0.0, 1.25], [0, 0, 1.25])
@@ -124,6 +124,6 @@ _FORKED: dict = {}
 
 
 def _count_paths():
-    from rimr.simulator.tracer import trace_paths
+    from rimr.simulator.trace.tracer import trace_paths
     f = _FORKED
     return len(trace_paths(f["scene"], f["rig"], f["pose"], f["settings"], backend=f["caster"]))

@@ -10,8 +10,8 @@ import trimesh
 from rimr.simulator.camera import (depth_caster, object_box, object_mesh, object_points, pixel_rays,
                                    render_depth, sample_surface)
 from rimr.simulator.geometry import look_at, yaw_pose
-from rimr.simulator.rig import load_rig
-from rimr.simulator.scene import Scene, SceneObject, box_part, make_ground
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.scene.scene import Scene, SceneObject, box_part, make_ground
 
 RIG = load_rig("iwr6843isk", {"camera": {"width": 64, "height": 48}})
 SIZE = np.array([2.0, 1.0, 0.8])

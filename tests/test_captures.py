@@ -8,9 +8,9 @@ from rimr.cli.sim import cli
 from rimr.dataset.captures import export_captures, import_captures
 from rimr.dataset.shards import open_dataset, write_manifest, write_shard
 from rimr.simulator.errors import RimrError
-from rimr.simulator.rig import load_rig
-from rimr.simulator.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
-from rimr.simulator.targets import PointTarget, point_targets
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.radar.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
+from rimr.simulator.radar.targets import PointTarget, point_targets
 
 
 def _make_dataset(root, rig, num_samples=2):

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from rimr.dataset.processing import radar_cube, range_axis_m
-from rimr.simulator.dca1000 import read_capture, sidecar_path, write_capture, write_codes
+from rimr.simulator.radar.dca1000 import read_capture, sidecar_path, write_capture, write_codes
 from rimr.simulator.errors import RimrError
-from rimr.simulator.rig import load_rig
-from rimr.simulator.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
-from rimr.simulator.targets import PointTarget, point_targets
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.radar.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
+from rimr.simulator.radar.targets import PointTarget, point_targets
 
 
 def test_word_order_is_frame_chirp_rx_then_lane_pairs(tmp_path):

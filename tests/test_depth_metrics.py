@@ -7,7 +7,7 @@ import pytest
 from rimr.models.depth_metrics import (fit_ground_box, min_area_rectangle, summarise, surface_overlap,
                                        view_metrics, yaw_difference_deg)
 from rimr.simulator.geometry import invert_pose, look_at, yaw_pose
-from rimr.simulator.rig import Camera
+from rimr.simulator.radar.rig import Camera
 
 CAM = Camera(width=320, height=240, hfov_deg=85.0, vfov_deg=54.0)
 K = CAM.intrinsics

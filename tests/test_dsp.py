@@ -1,5 +1,5 @@
 """DSP known answers: range, angle, power (radar equation), resolution, Cartesian regrid, CFAR, and
-numpy vs torch agreement. Point targets from simulator.targets, IF from the fast synthesis."""
+numpy vs torch agreement. Point targets from simulator.radar.targets, IF from the fast synthesis."""
 import math
 
 import numpy as np
@@ -10,9 +10,9 @@ from rimr.dataset import processing as P
 from rimr.dataset import processing_torch as T
 from rimr.simulator.constants import SPEED_OF_LIGHT_M_PER_S
 from rimr.simulator.geometry import sensor_to_spherical, spherical_to_sensor
-from rimr.simulator.rig import load_rig
-from rimr.simulator.signal import add_thermal_noise, synthesize_if
-from rimr.simulator.targets import PointTarget, point_targets
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.radar.signal import add_thermal_noise, synthesize_if
+from rimr.simulator.radar.targets import PointTarget, point_targets
 
 
 def _if(rig, *targets):

@@ -299,7 +299,7 @@ def test_views_cached_cubes_and_sar_reference(assets, tmp_path, capsys):
     # the two views stand opposite each other on the 10 m square's ring, both facing the centre
     eyes = d["pose/sensor_to_world"][:, :3, 3]
     np.testing.assert_allclose(eyes[0] + eyes[1], [0, 0, 2 * 1.25], atol=1e-5)
-    from rimr.simulator.rig import Rig
+    from rimr.simulator.radar.rig import Rig
     assert Rig.from_json(ds.attrs["rig_sar"]).num_antennas == 1536 and ds.rig.views.count == 2
 
 

@@ -6,8 +6,8 @@ import pytest
 import trimesh
 
 from rimr.simulator.errors import RimrError
-from rimr.simulator.materials import fresnel_reflectance, get_material, material_names
-from rimr.simulator.meshio import assign_material, axes_rotation, list_meshes, load_mesh, read_sidecar
+from rimr.simulator.scene.materials import fresnel_reflectance, get_material, material_names
+from rimr.simulator.scene.meshio import assign_material, axes_rotation, list_meshes, load_mesh, read_sidecar
 
 CARS = Path("/work/shared/meshes/cars")
 needs_cars = pytest.mark.skipif(not (CARS / "meshes.toml").is_file(),

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from rimr.simulator.rig import Rig, RigError, load_rig, rig_presets
+from rimr.simulator.radar.rig import Rig, RigError, load_rig, rig_presets
 
 
 def test_presets_ship_and_load():

@@ -11,7 +11,7 @@ import pytest
 from rimr.dataset.shards import (SCHEMA_VERSION, open_dataset, read_manifest, write_manifest,
                                  write_shard)
 from rimr.simulator.errors import RimrError
-from rimr.simulator.rig import load_rig
+from rimr.simulator.radar.rig import load_rig
 
 
 def _arrays(n_samples=3, n_views=2, seed=0):

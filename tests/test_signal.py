@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from rimr.simulator.constants import BOLTZMANN_J_PER_K, SPEED_OF_LIGHT_M_PER_S
-from rimr.simulator.paths import PathSet
-from rimr.simulator.rig import load_rig
-from rimr.simulator.signal import (add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if,
+from rimr.simulator.radar.paths import PathSet
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.radar.signal import (add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if,
                                    thermal_noise_power_w)
 
 C = SPEED_OF_LIGHT_M_PER_S
@@ -153,7 +153,7 @@ def test_fast_on_a_jittered_sar_rig_is_exact_and_thread_count_independent():
 
 def test_fast_sums_path_blocks(monkeypatch):
     """More paths than one block: the NUFFTs of the blocks add up to the direct sum."""
-    from rimr.simulator import signal
+    from rimr.simulator.radar import signal
 
     monkeypatch.setattr(signal, "_PATH_BLOCK", 64)
     rig = load_rig("iwr6843isk")

@@ -18,9 +18,9 @@ from rimr.models.config import load_config
 from rimr.models.stage1 import Stage1Task, build_task, orient_cube, skip_map
 from rimr.models.trainer import Trainer
 from rimr.simulator.geometry import spherical_to_sensor
-from rimr.simulator.rig import load_rig
-from rimr.simulator.signal import synthesize_if
-from rimr.simulator.targets import PointTarget, point_targets
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.radar.signal import synthesize_if
+from rimr.simulator.radar.targets import PointTarget, point_targets
 
 PAPER_INFO = {"cube_shape": [64, 64, 256], "image_size": [256, 256]}
 

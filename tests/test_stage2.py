@@ -183,7 +183,7 @@ def write_box_dataset(root, n_samples=8, gt_points=200, width=48, height=36, see
     from rimr.dataset.shards import write_manifest, write_shard
     from rimr.models.stage2_task import _box_surface
     from rimr.simulator.geometry import invert_pose, transform_points
-    from rimr.simulator.rig import load_rig
+    from rimr.simulator.radar.rig import load_rig
 
     rig = load_rig("3drimr-2snap", {"camera": {"width": width, "height": height}})
     poses = rig.views.poses()  # V 4 4

@@ -8,7 +8,7 @@ import pytest
 
 from rimr.cli.sim import main
 from rimr.dataset.shards import read_manifest, sha256_file
-from rimr.simulator.dca1000 import read_capture
+from rimr.simulator.radar.dca1000 import read_capture
 
 
 def _run(args, capsys):

@@ -7,9 +7,9 @@ import pytest
 
 from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import look_at, transform_points
-from rimr.simulator.rig import load_rig
-from rimr.simulator.scene import Scene, SceneObject, box_part, make_ground, quad_part
-from rimr.simulator.tracer import TraceSettings, ray_fan, speckle_phase, trace_paths, trace_settings
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.scene.scene import Scene, SceneObject, box_part, make_ground, quad_part
+from rimr.simulator.trace.tracer import TraceSettings, ray_fan, speckle_phase, trace_paths, trace_settings
 
 RIG = load_rig("iwr6843isk")
 EYE = np.array([0.0, 0.0, 1.0])
@@ -59,7 +59,7 @@ def lengths(paths):
 
 def range_profile(paths, n_fft=1024):
     from rimr.dataset.processing import range_axis_m, range_fft
-    from rimr.simulator.signal import synthesize_if
+    from rimr.simulator.radar.signal import synthesize_if
     x = synthesize_if(paths, RIG)
     return range_axis_m(RIG, n_fft), np.abs(range_fft(x, n_fft=n_fft)).mean(axis=0)
 
@@ -197,8 +197,8 @@ def test_settings_presets_and_validation():
 
 
 def test_scenarios_build_deterministic_scenes():
-    from rimr.simulator.meshio import from_trimesh
-    from rimr.simulator.scenarios import GROUND_ID, build_scene, load_scenario, scenario_names
+    from rimr.simulator.scene.meshio import from_trimesh
+    from rimr.simulator.scene.scenarios import GROUND_ID, build_scene, load_scenario, scenario_names
     import trimesh
     assert {"cars", "lbox-lab", "free-space"} <= set(scenario_names())
     with pytest.raises(KeyError, match="free-space"):
@@ -219,9 +219,9 @@ def test_scenarios_build_deterministic_scenes():
 
 
 def test_lbox_lab_has_walls_floor_and_a_flag_robot_that_moves():
-    from rimr.simulator.meshio import from_trimesh
-    from rimr.simulator.scenarios import CLUTTER_ID0, build_scene, load_scenario
-    lbox = pytest.importorskip("rimr.simulator.lbox", reason="L-box assets not written yet")
+    from rimr.simulator.scene.meshio import from_trimesh
+    from rimr.simulator.scene.scenarios import CLUTTER_ID0, build_scene, load_scenario
+    lbox = pytest.importorskip("rimr.simulator.scene.lbox", reason="L-box assets not written yet")
     asset = from_trimesh(lbox.make_lbox(), name="lbox", category="lbox", material="cardboard")
     rig = load_rig("3drimr-2snap")
     cfg = load_scenario("lbox-lab")
@@ -249,7 +249,7 @@ def test_large_metal_plate_returns_like_its_image_source():
     paths = trace_paths(Scene((plate(0, d, 4.0),)), RIG, POSE, settings)
     a = RIG.antenna
     g = 10 ** ((a.tx_gain_dbi + a.rx_gain_dbi) / 10)
-    from rimr.simulator.materials import get_material
+    from rimr.simulator.scene.materials import get_material
     refl = float(get_material("metal").reflectance(np.array(1.0), RIG.chirp.start_freq_hz))
     expected = RIG.receiver.tx_power_w * g * RIG.chirp.wavelength_m ** 2 * refl / ((4 * math.pi) ** 2 * (2 * d) ** 2)
     # the returns come from within a few lobe widths of boresight, where the pattern is within 1 %
@@ -257,7 +257,7 @@ def test_large_metal_plate_returns_like_its_image_source():
 
 
 def test_scenario_from_a_toml_file(tmp_path):
-    from rimr.simulator.scenarios import load_scenario
+    from rimr.simulator.scene.scenarios import load_scenario
     path = tmp_path / "wet-road.toml"
     path.write_text('base = "cars"\nground_material = "concrete"\nyaw_step_deg = 10.0\n')
     cfg = load_scenario(path)

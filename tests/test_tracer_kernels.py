@@ -1,19 +1,19 @@
-"""The tracer's compiled kernels (simulator/shading.py) against its numpy reference
-(simulator/tracer_numpy.py): same paths, same provenance, amplitudes equal to rounding."""
+"""The tracer's compiled kernels (simulator/trace/shading.py) against its numpy reference
+(simulator/trace/tracer_numpy.py): same paths, same provenance, amplitudes equal to rounding."""
 import math
 
 import numpy as np
 import pytest
 
-import rimr.simulator.tracer as tracer
-from rimr.simulator.backends import get_backend
-from rimr.simulator.backends.mitsuba import mitsuba_unavailable_reason
+import rimr.simulator.trace.tracer as tracer
+from rimr.simulator.trace.backends import get_backend
+from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
 from rimr.simulator.geometry import look_at
-from rimr.simulator.rig import load_rig
-from rimr.simulator.scene import Scene, SceneObject, box_part, make_ground
-from rimr.simulator.tracer import TraceSettings, speckle_phase, trace_paths
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.scene.scene import Scene, SceneObject, box_part, make_ground
+from rimr.simulator.trace.tracer import TraceSettings, speckle_phase, trace_paths
 
-shading = pytest.importorskip("rimr.simulator.shading", reason="numba is not installed")
+shading = pytest.importorskip("rimr.simulator.trace.shading", reason="numba is not installed")
 
 RIG = load_rig("iwr6843isk")
 #: off the 5 mm speckle grid: a surface lying exactly on a cell boundary (a ground at z = 0) gets
@@ -114,7 +114,7 @@ def test_speckle_hash_and_phase_match_the_numpy_definition():
 
 
 def test_compiled_fan_and_gains_match_numpy(monkeypatch):
-    from rimr.simulator import fan
+    from rimr.simulator.trace import fan
     settings = TraceSettings(angular_step_deg=1.0, seed=7)
     antenna = RIG.antenna
     dirs, omega, gain = fan.ray_fan_and_gain(settings, antenna, threads=2)
@@ -129,7 +129,7 @@ def test_compiled_fan_and_gains_match_numpy(monkeypatch):
 
 
 def test_fan_cache_keys_on_the_seed_only_with_jitter():
-    from rimr.simulator import fan
+    from rimr.simulator.trace import fan
     a = fan.ray_fan_and_gain(TraceSettings(angular_step_deg=1.0, seed=1), RIG.antenna)
     b = fan.ray_fan_and_gain(TraceSettings(angular_step_deg=1.0, seed=2), RIG.antenna)
     assert not np.array_equal(a[0], b[0]) and a[1] is b[1]  # new directions, shared solid angles

@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from .errors import RimrError
+from ..errors import RimrError
 from .rig import Rig
 from .signal import dequantize_adc, quantize_adc
-from .textfiles import read_json
+from ..files import read_json
 
 SIDECAR_FORMAT = "rimr-dca1000"
 SIDECAR_VERSION = 1

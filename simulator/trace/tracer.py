@@ -26,10 +26,10 @@ does not depend on the ray density) are dropped to keep path sets small.
 
 Implementation: the fan is cut into chunks that the tracer's threads run through all bounces; per
 bounce the Embree backend casts float32 rays on the calling thread (embreex releases the GIL) and
-the per-hit model runs in the compiled kernels of `simulator/shading.py` (numba, GIL released);
+the per-hit model runs in the compiled kernels of `simulator/trace/shading.py` (numba, GIL released);
 the returns are counted per chunk and written straight into the output arrays. Every ray is
 traced on its own and every stage keeps ray order, so the bytes do not depend on the threads or
-the chunks. `simulator/tracer_numpy.py` is the same model in numpy (the tests' reference, and
+the chunks. `simulator/trace/tracer_numpy.py` is the same model in numpy (the tests' reference, and
 the path taken without numba).
 """
 from __future__ import annotations
@@ -46,12 +46,12 @@ from numpy.lib.stride_tricks import as_strided
 
 from .backends import RayCaster, resolve_caster
 from .backends.embree import default_threads
-from .errors import RimrError
-from .geometry import invert_pose, transform_points
-from .paths import PathSet
-from .rig import Rig
-from .materials import fresnel_reflectance
-from .scene import Scene
+from ..errors import RimrError
+from ..geometry import invert_pose, transform_points
+from ..radar.paths import PathSet
+from ..radar.rig import Rig
+from ..scene.materials import fresnel_reflectance
+from ..scene.scene import Scene
 from . import fan, tracer_numpy
 from .tracer_numpy import _LUT_SIZE, SQ_DEG_SR, speckle_phase  # noqa: F401 (speckle_phase: public)
 
@@ -140,7 +140,7 @@ def ray_fan(settings: TraceSettings) -> tuple[np.ndarray, np.ndarray]:
     """Sensor-frame unit directions [N, 3] and the solid angle of each ray's cell [N] (sum = FOV).
 
     Cells are equal steps in azimuth and elevation; a ray sits at a uniform (seeded) place in its
-    cell by solid angle. Cached (`simulator/fan.py`); the arrays are read-only.
+    cell by solid angle. Cached (`simulator/trace/fan.py`); the arrays are read-only.
     """
     return fan.ray_fan_and_gain(settings, None)[:2]
 

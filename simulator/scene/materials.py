@@ -4,7 +4,7 @@ Values are typical 60 GHz figures (ITU-R P.2040 style fits eps' = a f^b, sigma =
 60 GHz where the recommendation lists the material; car-body steel is a good conductor). They are
 starting points, not measurements of any particular object.
 
-The scattering model the tracer uses per material (see `simulator/tracer.py`):
+The scattering model the tracer uses per material (see `simulator/trace/tracer.py`):
 - a specular lobe around the mirror direction: a von Mises-Fisher lobe (unit integral over the
   sphere, close to a Gaussian in the angle off the mirror direction) of width `lobe_width_rad`
   (the rms surface slope; never narrower than `MIN_LOBE_RAD`),
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .constants import VACUUM_PERMITTIVITY_F_PER_M
+from ..constants import VACUUM_PERMITTIVITY_F_PER_M
 
 #: Narrowest specular lobe [rad]: even a smooth car panel is curved and finite (diffraction ~ lambda/D)
 MIN_LOBE_RAD = math.radians(1.5)

@@ -55,7 +55,7 @@ def compiled_gain(antenna) -> tuple | None:
     """(q_az, q_el, floor) for the compiled fan gain if `antenna` is the rig's separable cos^q
     pattern and the compiled formula reproduces its `relative_gain` (checked on probe directions),
     else None (the tracer then calls `antenna.relative_gain`)."""
-    from .rig import AntennaPattern
+    from ..radar.rig import AntennaPattern
     if _shading is None or type(antenna) is not AntennaPattern:
         return None
     params = (antenna._exponent(antenna.az_half_power_beamwidth_deg),

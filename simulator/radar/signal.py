@@ -35,8 +35,8 @@ import os
 
 import numpy as np
 
-from .constants import SPEED_OF_LIGHT_M_PER_S
-from .errors import RimrError
+from ..constants import SPEED_OF_LIGHT_M_PER_S
+from ..errors import RimrError
 from .paths import PathSet
 from .rig import Rig
 

@@ -12,8 +12,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from ..errors import RimrError
-from ..scene import Scene
+from ...errors import RimrError
+from ...scene.scene import Scene
 from . import RayHits
 
 log = logging.getLogger(__name__)

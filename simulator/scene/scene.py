@@ -13,8 +13,8 @@ from functools import cached_property
 
 import numpy as np
 
-from .errors import RimrError
-from .geometry import transform_points
+from ..errors import RimrError
+from ..geometry import transform_points
 from .materials import Material, get_material
 from .meshio import MeshAsset, Part
 

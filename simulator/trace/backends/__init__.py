@@ -16,8 +16,8 @@ from typing import Protocol
 
 import numpy as np
 
-from ..errors import RimrError
-from ..scene import Scene
+from ...errors import RimrError
+from ...scene.scene import Scene
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
-"""Pure-numpy reference of the tracer's per-bounce work (the model of `simulator/tracer.py`).
+"""Pure-numpy reference of the tracer's per-bounce work (the model of `simulator/trace/tracer.py`).
 
-The tracer runs the compiled kernels of `simulator/shading.py`; this is the same model written with
+The tracer runs the compiled kernels of `simulator/trace/shading.py`; this is the same model written with
 numpy array operations, kept as the reference the tests compare the kernels against and as the
 path taken where numba cannot be imported. `trace_block` traces one block of rays through all
 bounces and returns one PathSet (or None) per bounce.
@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from .geometry import transform_points
-from .paths import PathSet
+from ..geometry import transform_points
+from ..radar.paths import PathSet
 SQ_DEG_SR = math.radians(1.0) ** 2  #: one square degree [sr]
 #: samples of the Fresnel look-up table over cos(theta_i) in [0, 1] (interpolation error < 1e-5)
 _LUT_SIZE = LUT_SIZE = 2049

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from .errors import RimrError
+from ..errors import RimrError
 from .loft import prism, revolve_y
 
 #: the paper's L-box bounding box, length x width x height [m]

@@ -24,12 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from .errors import RimrError
-from .textfiles import read_toml
-from .geometry import yaw_pose
+from ..errors import RimrError
+from ..files import read_toml
+from ..geometry import yaw_pose
 from .materials import get_material
 from .meshio import MeshAsset, Part, assign_material, from_trimesh
-from .rig import Rig
+from ..radar.rig import Rig
 from .scene import Scene, SceneObject, make_ground, make_wall
 
 #: object ids: the target is 0, clutter from 1, walls from 100, the ground 1000

@@ -10,8 +10,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..errors import RimrError
-from ..scene import Scene
+from ...errors import RimrError
+from ...scene.scene import Scene
 from . import RayHits
 
 log = logging.getLogger(__name__)

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .constants import SPEED_OF_LIGHT_M_PER_S
-from .errors import RimrError
-from .geometry import spherical_to_sensor
+from ..constants import SPEED_OF_LIGHT_M_PER_S
+from ..errors import RimrError
+from ..geometry import spherical_to_sensor
 from .paths import PathSet
 from .rig import Rig
 

@@ -1,13 +1,13 @@
-"""Compiled per-hit kernels of the radar tracer (numba, nogil): the model of `simulator/tracer.py`.
+"""Compiled per-hit kernels of the radar tracer (numba, nogil): the model of `simulator/trace/tracer.py`.
 
 The tracer runs these on its worker threads between ray casts; they release the GIL, as embreex
 does, so shading runs on every core. Each kernel keeps the order of its rays (compaction is
 stable), so the output does not depend on how the rays are split into chunks or threads. The
-arithmetic follows `simulator/tracer_numpy.py` (the reference) operation by operation; results
+arithmetic follows `simulator/trace/tracer_numpy.py` (the reference) operation by operation; results
 agree with it to rounding (a few ulp from exp/sin/cos and summation order).
 
 Kernels:
-- `fan_rows`: the ray fan's directions and transmit gains (`simulator/fan.py`).
+- `fan_rows`: the ray fan's directions and transmit gains (`simulator/trace/fan.py`).
 - `primary_rays`: sensor-frame fan directions -> world directions (float64) and float32 rays.
 - `shade_hits`: closest hits of one bounce -> the continuing rays and the shadow-ray candidates.
 - `count_returns`, `emit_returns`: unblocked candidates -> how many path rows, then the rows (sensor

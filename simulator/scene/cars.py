@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 from scipy.interpolate import PchipInterpolator
 
-from .errors import RimrError
+from ..errors import RimrError
 from .loft import fillet_polyline, loft, mirror_ring, resample_between, revolve_y, sheet
 
 log = logging.getLogger(__name__)

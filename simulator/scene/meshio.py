@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from .errors import RimrError
-from .textfiles import read_toml
+from ..errors import RimrError
+from ..files import read_toml
 from .materials import get_material, material_names
 
 log = logging.getLogger(__name__)

@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from .errors import RimrError
-from .constants import BOLTZMANN_J_PER_K, REFERENCE_TEMPERATURE_K, SPEED_OF_LIGHT_M_PER_S
-from .geometry import look_at
-from .textfiles import read_toml
+from ..errors import RimrError
+from ..constants import BOLTZMANN_J_PER_K, REFERENCE_TEMPERATURE_K, SPEED_OF_LIGHT_M_PER_S
+from ..geometry import look_at
+from ..files import read_toml
 
 
 class RigError(RimrError):
@@ -508,7 +508,7 @@ def _deep_merge(base: dict, override: dict) -> dict:
 
 def rig_presets() -> list[str]:
     """Names of the rig presets shipped with the package."""
-    folder = resources.files("rimr.simulator") / "presets" / "rigs"
+    folder = resources.files("rimr.simulator.radar") / "presets"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
@@ -532,7 +532,7 @@ def _resolve(name_or_path: str | Path, seen: tuple[str, ...] = ()) -> tuple[dict
             raise KeyError(f"unknown rig preset {name!r}; presets: {', '.join(rig_presets())} "
                            "(or give a path to a .toml file)")
         source = f"rig preset {name}"
-        data = _read_toml((resources.files("rimr.simulator") / "presets" / "rigs" / f"{name}.toml")
+        data = _read_toml((resources.files("rimr.simulator.radar") / "presets" / f"{name}.toml")
                           .read_text(), source)
         data.setdefault("name", name)
     base = data.get("base")
