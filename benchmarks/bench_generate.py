@@ -33,7 +33,7 @@ MESH_SETS = {"project": REPO / "assets" / "cars", "third-party": REPO.parent / "
 
 def _one_case(meshes: str, workers: int, quality: str, orientations: int) -> dict:
     """Run in a subprocess: generate into a temporary folder and report rate, bytes and memory."""
-    from rimr.simulator.generate import build_config, plan_run, run_plan
+    from rimr.dataset.generate import build_config, plan_run, run_plan
 
     config = build_config([meshes], orientations=orientations, quality=quality, test_fraction=0.0,
                           shard_size=1000)
@@ -55,7 +55,7 @@ def _one_case(meshes: str, workers: int, quality: str, orientations: int) -> dic
 
 def _breakdown(meshes: str, quality: str) -> dict:
     """CPU time (all threads of this process) of each stage of one sample of every mesh, the pipeline of
-    simulator/sample.py stage by stage; CPU time, unlike wall time, does not grow when others share the cores."""
+    dataset/generate/sample.py stage by stage; CPU time, unlike wall time, does not grow when others share the cores."""
     import dataclasses
 
     import numpy as np
@@ -63,7 +63,7 @@ def _breakdown(meshes: str, quality: str) -> dict:
     from rimr.simulator import camera
     from rimr.simulator.scene import meshio
     from rimr.simulator.trace.backends import get_backend
-    from rimr.simulator.generate_config import build_config, sample_seed
+    from rimr.dataset.generate.config import build_config, sample_seed
     from rimr.simulator.scene.scenarios import ScenarioConfig, build_scene
     from rimr.simulator.radar.signal import add_thermal_noise, synthesize_if
     from rimr.simulator.trace.tracer import TraceSettings, trace_paths

@@ -53,13 +53,13 @@ def _timed(fn, repeat: int = 1, clock=time.perf_counter):
 
 def car_view_paths() -> tuple[PathSet, str]:
     """The paths of one traced view of the first project car at default quality, built as
-    simulator/sample.py builds them (read-only use of the generator's pieces)."""
+    dataset/generate/sample.py builds them (read-only use of the generator's pieces)."""
     import dataclasses
     from pathlib import Path
 
     from rimr.simulator.scene import meshio
     from rimr.simulator.trace.backends import get_backend
-    from rimr.simulator.generate_config import build_config, sample_seed
+    from rimr.dataset.generate.config import build_config, sample_seed
     from rimr.simulator.scene.scenarios import ScenarioConfig, build_scene
     from rimr.simulator.trace.tracer import TraceSettings, trace_paths
 

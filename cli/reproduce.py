@@ -150,7 +150,7 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
            "--quality", plan["quality"], "--rig", plan["rig"], "--scenario", plan["scenario"], "--seed", str(seed),
            "--workers", str(workers)]
     gen += ["--split", plan["split"]] if "split" in plan else ["--test-fraction", str(plan["test_fraction"])]
-    from rimr.simulator.generate_config import build_config
+    from rimr.dataset.generate import build_config
     gen_config = build_config([mesh_dir], orientations=plan["orientations"], rig=plan["rig"],
                               scenario=plan["scenario"], seed=seed, quality=plan["quality"],
                               split=plan.get("split"), test_fraction=plan.get("test_fraction"), check_meshes=False)

@@ -79,7 +79,8 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
 
     Rerunning the same command resumes; a folder made with other settings is refused.
     """
-    from rimr.simulator.generate import _code_revision, build_config, older_shards, plan_run, run_plan
+    from rimr.dataset.generate import build_config, older_shards, plan_run, run_plan
+    from rimr.simulator.provenance import code_revision
 
     if workers is None:
         workers = max(1, min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
@@ -103,7 +104,7 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
         click.echo(f"rimr-sim: resuming, {len(plan.done)} of {len(plan.shards)} shards already done", err=True)
         for rev, js in older_shards(plan).items():
             click.echo(f"rimr-sim: warning: {len(js)} kept shard(s) were written by code revision {rev[:12]}, "
-                       f"this is {_code_revision()[:12]}: same config, but this code may give other bytes; "
+                       f"this is {code_revision()[:12]}: same config, but this code may give other bytes; "
                        "delete them to remake them", err=True)
     bar = _Progress(plan.samples_todo, "generate")
     t0 = time.monotonic()
@@ -123,7 +124,7 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
               help="Merged dataset folder (may be one of the parts).")
 def merge_command(parts, out) -> None:
     """Join the parts of a run split with --num-shards into one dataset (manifest.json)."""
-    from rimr.simulator.generate import merge_datasets
+    from rimr.dataset.generate import merge_datasets
 
     data = merge_datasets(parts, out)
     done = {e["index"] for e in data["shards"]}

@@ -1,1 +1,1 @@
-"""rimr.dataset."""
+"""rimr.dataset: the shard contract (docs/contract.md), dataset generation, radar DSP, torch datasets."""

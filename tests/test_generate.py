@@ -307,7 +307,7 @@ def test_a_second_run_on_the_same_part_is_refused(assets, reference):
     import fcntl
 
     from rimr.simulator.errors import RimrError
-    from rimr.simulator.generate import build_config, plan_run, run_plan
+    from rimr.dataset.generate import build_config, plan_run, run_plan
 
     config = build_config([assets], orientations=6, rig=assets / "rig.toml", scenario="free-space",
                           quality="draft", shard_size=2, test_fraction=0.5)
@@ -323,7 +323,7 @@ def test_a_dead_worker_stops_the_run_with_an_error(assets, tmp_path):
     import multiprocessing as mp
 
     from rimr.simulator.errors import RimrError
-    from rimr.simulator.generate import build_config, plan_run, run_plan
+    from rimr.dataset.generate import build_config, plan_run, run_plan
 
     config = build_config([assets], orientations=6, rig=assets / "rig.toml", scenario="free-space",
                           quality="draft", shard_size=2, test_fraction=0.5)

@@ -11,7 +11,7 @@ from rimr.dataset.shards import open_dataset, write_manifest, write_shard
 from rimr.dataset.stage1 import Stage1Dataset, normalize_cube
 from rimr.dataset.stage2 import Stage2Dataset, farthest_point_sample, item_rng, resample
 from rimr.simulator.errors import RimrError
-from rimr.simulator.generate import build_config, plan_run, run_plan
+from rimr.dataset.generate import build_config, plan_run, run_plan
 
 os.environ["RIMR_CODE_REVISION"] = "test"
 

@@ -2,7 +2,7 @@
 
 `make_sample_fn(config)` returns g -> per-sample arrays (shard keys without the sample axis). It is
 built once per worker process (meshes load lazily and stay cached). Every random draw comes from the
-sample seed (`generate.sample_seed`): the scene (yaw jitter, speckle, clutter), the ray jitter of each
+sample seed (`config.sample_seed`): the scene (yaw jitter, speckle, clutter), the ray jitter of each
 view, the receiver noise of each view and the GT surface samples each get their own child stream of
 `np.random.SeedSequence(seed)`, so a sample is reproducible from (config, seed) alone.
 """
@@ -14,7 +14,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .generate_config import GenerateConfig, sample_seed
+from rimr.simulator import camera
+from rimr.simulator.radar.signal import add_thermal_noise, synthesize_if, thermal_noise_power_w
+from rimr.simulator.scene import meshio
+from rimr.simulator.scene.scenarios import ScenarioConfig, build_scene
+from rimr.simulator.trace.backends import get_backend
+from rimr.simulator.trace.tracer import TraceSettings, trace_paths
+
+from .. import processing
+from .config import GenerateConfig, sample_seed
 
 log = logging.getLogger(__name__)
 
@@ -37,15 +45,6 @@ def _seed_int(seq: np.random.SeedSequence) -> int:
 
 def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
     """The per-sample simulation for `config` (g -> arrays); see the module docstring."""
-    from rimr.dataset import processing
-
-    from . import camera
-    from .scene import meshio
-    from .trace.backends import get_backend
-    from .scene.scenarios import ScenarioConfig, build_scene
-    from .radar.signal import add_thermal_noise, synthesize_if, thermal_noise_power_w
-    from .trace.tracer import TraceSettings, trace_paths
-
     rig = config.rig
     sar_rig = config.sar_rig
     scenario = ScenarioConfig(**config.scenario)

@@ -7,6 +7,7 @@ dataset (resume refuses a folder with another hash) and seeds every sample (`sam
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -16,7 +17,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .errors import RimrError
+from rimr.simulator.errors import RimrError
+from rimr.simulator.radar.rig import Rig, load_rig
+from rimr.simulator.scene import meshio
+from rimr.simulator.scene.scenarios import load_scenario
+from rimr.simulator.trace.tracer import trace_settings
 
 
 #: quality names = trace presets (ray spacing, bounces) in simulator.trace.tracer.TRACE_PRESETS
@@ -93,13 +98,11 @@ class GenerateConfig:
         return hashlib.sha256(blob.encode()).hexdigest()
 
     @property
-    def rig(self):
-        from .radar.rig import Rig
+    def rig(self) -> Rig:
         return Rig.from_json(self.rig_json)
 
     @property
-    def sar_rig(self):
-        from .radar.rig import Rig
+    def sar_rig(self) -> Rig | None:
         return None if self.sar_rig_json is None else Rig.from_json(self.sar_rig_json)
 
     @property
@@ -159,8 +162,6 @@ def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None
     With `check`, every mesh is loaded once here, so a bad file, wrong units (the loader's size check)
     or an unknown material stops the run before anything is written.
     """
-    from .scene import meshio
-
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     files: list[Path] = []
     for p in map(Path, paths):
@@ -196,10 +197,8 @@ def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None
     return tuple(entries)
 
 
-def _views_override(rig, views: int | None):
+def _views_override(rig: Rig, views: int | None) -> Rig:
     """The rig with `views` radar+camera pairs (a square layout becomes the equivalent ring)."""
-    from .radar.rig import Rig
-
     if views is None or views == rig.views.count:
         return rig
     if not isinstance(views, int) or views < 1:
@@ -214,11 +213,9 @@ def _views_override(rig, views: int | None):
     return Rig.from_dict(d, source=f"rig {rig.name} with --views {views}")
 
 
-def sar_reference_rig(rig):
+def sar_reference_rig(rig: Rig) -> Rig:
     """The full-scale 24 x 64 SAR array of the 3drimr-sar preset on the input rig's chirp, camera,
     views and receiver: the reference beside the 2-snapshot input."""
-    from .radar.rig import Rig, load_rig
-
     sar = load_rig("3drimr-sar").to_dict()
     d = rig.to_dict()
     d.update(name="3drimr-sar", array=sar["array"], sar=sar["sar"])
@@ -232,12 +229,6 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
                  gt_points: int = 4096, mesh_overrides: dict[str, Any] | None = None,
                  check_meshes: bool = True) -> GenerateConfig:
     """Resolve and check every input of a generate run (meshes, rig, scenario, quality, split)."""
-    import dataclasses
-
-    from .radar.rig import load_rig
-    from .scene.scenarios import load_scenario
-    from .trace.tracer import trace_settings
-
     if quality not in QUALITIES:
         raise RimrError(f"generate: --quality must be one of {', '.join(QUALITIES)}, got {quality!r}")
     if not isinstance(seed, int) or seed < 0:

@@ -1,0 +1,64 @@
+"""Joining the parts of a split generate run (`--num-shards K`) into one dataset."""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+from typing import Any, Sequence
+
+from rimr.simulator.errors import RimrError
+
+from ..shards import read_manifest, sha256_file, write_manifest
+
+
+def merge_datasets(inputs: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
+    """Join the parts of a split run (`--num-shards K`) into one dataset with `manifest.json`.
+
+    `inputs` are folders holding part manifests (and their shards); `out` may be one of them. Shards
+    are checked against their sha256 and copied (hard-linked where possible) into `out`. Returns the
+    merged manifest; it lists which planned shards are still missing, if any.
+    """
+    out = Path(out)
+    parts: list[tuple[Path, dict]] = []
+    for folder in map(Path, inputs):
+        if not folder.is_dir():
+            raise RimrError(f"{folder}: dataset folder not found")
+        names = sorted(p.name for p in folder.glob("manifest*.json"))
+        if not names:
+            raise RimrError(f"{folder}: no manifest*.json to merge")
+        parts += [(folder, read_manifest(folder, name)) for name in names]
+    chash = parts[0][1]["config_hash"]
+    for folder, data in parts:
+        if data["config_hash"] != chash:
+            raise RimrError(f"{folder}: config hash {data['config_hash'][:12]} differs from "
+                            f"{chash[:12]}: these parts come from different configurations")
+    out.mkdir(parents=True, exist_ok=True)
+    entries: dict[int, dict] = {}
+    for folder, data in parts:
+        for entry in data["shards"]:
+            j = int(entry["index"])
+            if j in entries:
+                if entries[j]["sha256"] != entry["sha256"]:
+                    raise RimrError(f"{folder / entry['file']}: differs from another copy of shard {j}")
+                continue
+            src, dst = folder / entry["file"], out / entry["file"]
+            if not src.is_file() or sha256_file(src) != entry["sha256"]:
+                raise RimrError(f"{src}: missing or does not match its manifest sha256")
+            if src.resolve() != dst.resolve():
+                tmp = dst.with_name(f"{dst.name}.{os.getpid()}.tmp")
+                try:
+                    os.link(src, tmp)
+                except OSError:
+                    shutil.copyfile(src, tmp)
+                os.replace(tmp, dst)
+            entries[j] = dict(entry)
+    first = parts[0][1]
+    total = int(first.get("total_shards", len(entries)))
+    extra = {k: v for k, v in first.items()
+             if k not in ("shards", "split", "config_hash", "num_samples", "format", "schema_version")}
+    extra.update({"expected_shards": list(range(total)), "part": [0, 1]})
+    write_manifest(out, [entries[j] for j in sorted(entries)], config_hash=chash, split=first.get("split"),
+                   extra=extra)
+    for stale in out.glob("manifest.part-*.json"):
+        stale.unlink()
+    return read_manifest(out)
