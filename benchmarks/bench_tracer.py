@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rimr.simulator.trace.backends import get_backend
+from rimr.simulator.trace.backends import RayCaster, get_backend
 from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
 from rimr.simulator.scene.meshio import list_meshes, load_mesh
 from rimr.simulator.radar.rig import load_rig
@@ -36,12 +36,12 @@ from rimr.simulator.trace import tracer
 from rimr.simulator.trace.tracer import TraceSettings, trace_paths, trace_settings
 
 
-class Recorder:
-    """Wraps a caster and keeps every batch it is asked to cast."""
+class Recorder(RayCaster):
+    """Wraps a caster, declares what it declares, and keeps every batch it is asked to cast."""
 
     def __init__(self, caster):
         self.caster, self.scene, self.name = caster, caster.scene, caster.name
-        self.block_rays = caster.block_rays
+        self.capabilities, self.block_rays = caster.capabilities, caster.block_rays
         self.batches: list[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]] = []
 
     def intersect(self, o, d, tmax=None):
@@ -52,8 +52,9 @@ class Recorder:
         self.batches.append(("occ", o, d, np.broadcast_to(tmax, (len(o),))))
         return self.caster.occluded(o, d, tmax)
 
-    # the Embree backend's float32 entry points, which the tracer's workers call (Embree writes
-    # the hit distances into tmax, so keep a copy); recorded from several threads: list.append is atomic
+    # the float32 entry points of a caster with prim_queries (Embree), which the tracer's workers call
+    # (Embree writes the hit distances into tmax, so keep a copy); recorded from several threads:
+    # list.append is atomic
     def intersect_prim(self, o, d, tmax):
         self.batches.append(("hit", o, d, tmax.copy()))
         return self.caster.intersect_prim(o, d, tmax)

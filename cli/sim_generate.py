@@ -57,6 +57,8 @@ class _Progress:
               help="Samples per shard (the unit of resume).")
 @click.option("--quality", type=click.Choice(["draft", "default", "high"]), default="default",
               show_default=True, help="Ray density and bounces.")
+@click.option("--backend", type=click.Choice(["embree", "mitsuba"]), default="embree", show_default=True,
+              help="Ray-cast library of the radar tracer and the depth camera (Mitsuba: cuda on a GPU, else llvm).")
 @click.option("--num-shards", type=int, default=1, show_default=True,
               help="Split the run into K parts (e.g. one per machine) ...")
 @click.option("--shard-index", type=int, default=0, show_default=True, help="... and make part I.")
@@ -73,7 +75,7 @@ class _Progress:
 @click.option("--up", default=None, help="Override the up axis of the mesh files (x, -y, ...).")
 @click.option("--forward", default=None, help="Override the forward (length) axis of the mesh files.")
 def generate_command(meshes, more_meshes, out, orientations, views, rig, scenario, seed, workers, shard_size,
-                     quality, num_shards, shard_index, split_preset, test_fraction, cache_cubes, sar_reference,
+                     quality, backend, num_shards, shard_index, split_preset, test_fraction, cache_cubes, sar_reference,
                      gt_points, category, scale_to_m, up, forward) -> None:
     """Simulate a dataset: radar IF, depth images and GT clouds for every mesh and orientation.
 
@@ -93,7 +95,7 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
                           test_fraction=None if split_preset else test_fraction, cache_cubes=cache_cubes,
                           sar_reference=sar_reference, gt_points=gt_points,
                           mesh_overrides={"category": category, "scale_to_m": scale_to_m, "up": up,
-                                          "forward": forward})
+                                          "forward": forward}, backend=backend)
     plan = plan_run(config, out, num_shards=num_shards, shard_index=shard_index)
     n_views = config.rig.views.count
     click.echo(f"rimr-sim: {len(config.meshes)} meshes x {config.orientations} orientations x {n_views} views "

@@ -42,7 +42,7 @@ def render_depth(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, object_ids
     object occludes).
     """
     ids = scene.target_ids if object_ids is None else tuple(int(i) for i in object_ids)
-    caster = backend if hasattr(backend, "intersect") else depth_caster(scene, backend, ids)
+    caster = backend if isinstance(backend, RayCaster) else depth_caster(scene, backend, ids)
     cam = rig.camera
     rays = pixel_rays(cam.intrinsics, cam.height, cam.width).reshape(-1, 3)  # HW 3, z = 1
     norm = np.linalg.norm(rays, axis=1)

@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rimr.simulator.trace.backends import get_backend, resolve_caster
+from rimr.simulator.trace.backends import RayCaster, get_backend, resolve_caster
 from rimr.simulator.trace.backends.embree import EmbreeBackend
 from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
 from rimr.simulator.errors import RimrError
@@ -127,3 +127,68 @@ def _count_paths():
     from rimr.simulator.trace.tracer import trace_paths
     f = _FORKED
     return len(trace_paths(f["scene"], f["rig"], f["pose"], f["settings"], backend=f["caster"]))
+
+
+class _NoPrimCaster(RayCaster):
+    """Embree behind only the two required queries: the tracer must take its general path."""
+
+    name = "embree-no-prim"
+
+    def __init__(self, scene):
+        self.scene, self.inner, self.calls = scene, EmbreeBackend().build(scene), 0
+
+    def intersect(self, origins, directions, tmax=None):
+        self.calls += 1
+        return self.inner.intersect(origins, directions, tmax)
+
+    def occluded(self, origins, directions, tmax):
+        return self.inner.occluded(origins, directions, tmax)
+
+
+def test_the_tracer_reads_declared_capabilities():
+    from rimr.simulator.geometry import look_at
+    from rimr.simulator.radar.rig import load_rig
+    from rimr.simulator.trace.tracer import TraceSettings, trace_paths
+    scene = _scene()
+    assert EmbreeBackend().build(scene).capabilities.prim_queries
+    plain = _NoPrimCaster(scene)
+    assert not plain.capabilities.prim_queries
+    with pytest.raises(NotImplementedError, match="capabilities.prim_queries"):
+        plain.intersect_prim(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), np.ones(1, np.float32))
+    rig, pose = load_rig("iwr6843isk"), look_at([5.0, 0.0, 1.25], [0, 0, 1.25])
+    settings = TraceSettings(angular_step_deg=0.5, max_bounces=2)
+    fast = trace_paths(scene, rig, pose, settings, backend="embree")
+    general = trace_paths(scene, rig, pose, settings, backend=plain)
+    assert plain.calls > 0  # the general path ran (a primitive query would have raised)
+    assert abs(len(fast) - len(general)) <= 0.002 * len(fast)
+    power = [np.sum(np.abs(p.amplitude) ** 2) for p in (fast, general)]
+    assert power[1] == pytest.approx(power[0], rel=1e-3)
+
+
+def test_casters_keep_no_tracer_state_and_bad_backends_are_refused():
+    import gc
+    import weakref
+
+    from rimr.simulator.geometry import look_at
+    from rimr.simulator.radar.rig import load_rig
+    from rimr.simulator.trace import tracer
+    scene = _scene()
+    caster = get_backend("embree").build(scene)
+    tracer.trace_paths(scene, load_rig("iwr6843isk"), look_at([5.0, 0, 1.25], [0, 0, 1.25]),
+                       tracer.TraceSettings(angular_step_deg=1.0, max_bounces=1), backend=caster)
+    assert caster in tracer._TABLES and not any(k.startswith("_rimr") for k in vars(caster))
+    cached, gone = len(tracer._TABLES), weakref.ref(caster)
+    del caster
+    gc.collect()
+    assert gone() is None and len(tracer._TABLES) == cached - 1  # the cache entry went with its caster
+    with pytest.raises(RimrError, match="must be a name, a backend or a ray caster"):
+        resolve_caster(scene, object())
+
+
+def test_ray_threads_come_from_the_registry(monkeypatch):
+    from rimr.simulator.trace.backends import default_threads
+    monkeypatch.setenv("RIMR_RAY_THREADS", "3")
+    assert default_threads() == 3 and EmbreeBackend().build(_scene()).threads == 3
+    monkeypatch.setenv("RIMR_RAY_THREADS", "many")
+    with pytest.raises(RimrError, match="RIMR_RAY_THREADS='many' must be an integer"):
+        default_threads()

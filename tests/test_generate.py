@@ -19,6 +19,7 @@ import trimesh
 
 from rimr.cli.sim import main
 from rimr.dataset.shards import open_dataset
+from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
 
 os.environ["RIMR_CODE_REVISION"] = "test"  # shard bytes must not depend on commits made meanwhile
 
@@ -341,3 +342,57 @@ def test_a_dead_worker_stops_the_run_with_an_error(assets, tmp_path):
         run_plan(plan, workers=2, progress=progress)
     assert killed and time.monotonic() - t0 < 60
     assert not list((tmp_path / "dead").glob("*.tmp"))
+
+
+@pytest.mark.skipif(mitsuba_unavailable_reason() is not None,
+                    reason=f"Mitsuba cannot run here: {mitsuba_unavailable_reason()}")
+def test_generate_with_the_mitsuba_backend(assets, tmp_path, capsys, monkeypatch):
+    from rimr.dataset.generate import build_config
+    from rimr.simulator.camera import render_depth
+    from rimr.simulator.scene.meshio import load_mesh
+    from rimr.simulator.scene.scene import Scene, SceneObject
+    from rimr.simulator.trace.backends.embree import EmbreeCaster
+    from rimr.simulator.trace.backends.mitsuba import MitsubaCaster
+
+    calls = {"mitsuba": 0}
+
+    def counted(method):
+        def call(self, *args, **kwargs):
+            calls["mitsuba"] += 1
+            return method(self, *args, **kwargs)
+        return call
+
+    def refused(self, *args, **kwargs):
+        raise AssertionError("Embree was used in a --backend mitsuba run")
+
+    monkeypatch.setattr(MitsubaCaster, "intersect", counted(MitsubaCaster.intersect))
+    for name in ("intersect", "occluded", "intersect_prim", "occluded_prim"):
+        monkeypatch.setattr(EmbreeCaster, name, refused)
+    out = tmp_path / "mitsuba"  # one worker: the samples are made in this process, under the spies
+    code, _, err = run_cli(gen_args(assets, out, "--backend", "mitsuba", orientations=2), capsys)
+    assert code == 0, err
+    assert calls["mitsuba"] >= 2 * 4 * 2  # 2 samples x 4 views x (depth + at least one bounce)
+    monkeypatch.undo()
+    ds = open_dataset(out)
+    assert ds.attr_json("scene")["backend"] == "mitsuba" and ds.manifest["config"]["backend"] == "mitsuba"
+    # another backend is another dataset; naming the default one is the same dataset as before
+    args = dict(orientations=2, rig=assets / "rig.toml", scenario="free-space", quality="draft", shard_size=2,
+                test_fraction=0.5)
+    embree = build_config([assets], **args)
+    assert build_config([assets], backend="embree", **args).config_hash == embree.config_hash
+    assert ds.manifest["config_hash"] == build_config([assets], backend="mitsuba", **args).config_hash
+    assert ds.manifest["config_hash"] != embree.config_hash and "backend" not in embree.to_dict()
+    # Embree renders the same box at the stored pose to within 1 mm of Mitsuba's depth
+    d = ds.read(0, ["camera/depth", "pose/sensor_to_world", "object/to_world"])
+    box = SceneObject.from_asset(load_mesh(assets / "box.obj"), 0, d["object/to_world"].astype(float))
+    scene = Scene((box,))
+    for view, pose in enumerate(d["pose/sensor_to_world"].astype(float)):
+        ref, got = render_depth(scene, ds.rig, pose, backend="embree"), d["camera/depth"][view]
+        both = (ref > 0) & (got > 0)
+        assert np.mean((ref > 0) == (got > 0)) > 0.995 and both.sum() > 50
+        assert np.max(np.abs(ref[both] - got[both])) < 1e-3
+
+
+def test_generate_refuses_an_unknown_backend(assets, tmp_path, capsys):
+    code, _, err = run_cli(gen_args(assets, tmp_path / "x", "--backend", "optix"), capsys)
+    assert code == 2 and "optix" in err and not (tmp_path / "x").exists()

@@ -11,9 +11,8 @@ from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
 from rimr.simulator.geometry import look_at
 from rimr.simulator.radar.rig import load_rig
 from rimr.simulator.scene.scene import Scene, SceneObject, box_part, make_ground
+from rimr.simulator.trace import shading
 from rimr.simulator.trace.tracer import TraceSettings, speckle_phase, trace_paths
-
-shading = pytest.importorskip("rimr.simulator.trace.shading", reason="numba is not installed")
 
 RIG = load_rig("iwr6843isk")
 #: off the 5 mm speckle grid: a surface lying exactly on a cell boundary (a ground at z = 0) gets
@@ -136,3 +135,14 @@ def test_fan_cache_keys_on_the_seed_only_with_jitter():
     c = fan.ray_fan_and_gain(TraceSettings(angular_step_deg=1.0, seed=1, jitter=False), RIG.antenna)
     d = fan.ray_fan_and_gain(TraceSettings(angular_step_deg=1.0, seed=2, jitter=False), RIG.antenna)
     assert c[0] is d[0] and c[2] is d[2]  # one cached fan for every seed
+
+
+def test_without_numba_the_tracer_does_not_import():
+    """No silent numpy fallback: a missing numba stops the import with a message that says so."""
+    import subprocess
+    import sys
+    code = ("import sys; sys.modules['numba'] = None\n"
+            "try:\n    import rimr.simulator.trace.tracer\nexcept ImportError as exc:\n    print(exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "compiled kernels cannot be imported" in out.stdout and "pip install numba" in out.stdout

@@ -21,11 +21,14 @@ from rimr.simulator.errors import RimrError
 from rimr.simulator.radar.rig import Rig, load_rig
 from rimr.simulator.scene import meshio
 from rimr.simulator.scene.scenarios import load_scenario
+from rimr.simulator.trace.backends import BACKENDS, get_backend
 from rimr.simulator.trace.tracer import trace_settings
 
 
 #: quality names = trace presets (ray spacing, bounces) in simulator.trace.tracer.TRACE_PRESETS
 QUALITIES = ("draft", "default", "high")
+#: the ray-cast backend when none is named
+DEFAULT_BACKEND = "embree"
 #: split presets: name -> (train orientations, test orientations) per mesh
 SPLIT_PRESETS = {"paper": (300, 200)}
 #: orientations per mesh when neither --orientations nor --split is given: a small first dataset
@@ -60,6 +63,8 @@ class GenerateConfig:
     gt_points: int = 4096
     cache_cubes: bool = False
     sar_rig_json: str | None = None  #: full-scale reference rig, or None
+    #: ray-cast backend of the radar tracer and the depth camera (its hits, hence the bytes, differ)
+    backend: str = DEFAULT_BACKEND
 
     def __post_init__(self) -> None:
         if not self.meshes:
@@ -70,12 +75,14 @@ class GenerateConfig:
                 raise RimrError(f"generate: --{name.replace('_', '-')} must be a positive integer, got {value!r}")
         if self.quality not in QUALITIES:
             raise RimrError(f"generate: --quality must be one of {', '.join(QUALITIES)}, got {self.quality!r}")
+        if self.backend not in BACKENDS:
+            raise RimrError(f"generate: --backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if any(not 0 <= o < self.orientations for o in self.test_orientations):
             raise RimrError("generate: test orientations outside 0..orientations-1")
 
     # -- derived ---------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "meshes": [{"name": m.name, "file": Path(m.path).name, "category": m.category, "sha256": m.sha256}
                        for m in self.meshes],
             "orientations": self.orientations,
@@ -90,6 +97,11 @@ class GenerateConfig:
             "cache_cubes": self.cache_cubes,
             "sar_rig": None if self.sar_rig_json is None else json.loads(self.sar_rig_json),
         }
+        # The default backend is left out, so the hash (and the sample seeds) of an Embree dataset is
+        # what it was before the backend was configurable; any other backend names another dataset.
+        if self.backend != DEFAULT_BACKEND:
+            out["backend"] = self.backend
+        return out
 
     @property
     def config_hash(self) -> str:
@@ -227,12 +239,18 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
                  quality: str = "default", shard_size: int = 16, split: str | None = None,
                  test_fraction: float | None = 0.2, cache_cubes: bool = False, sar_reference: bool = False,
                  gt_points: int = 4096, mesh_overrides: dict[str, Any] | None = None,
-                 check_meshes: bool = True) -> GenerateConfig:
-    """Resolve and check every input of a generate run (meshes, rig, scenario, quality, split)."""
+                 check_meshes: bool = True, backend: str = DEFAULT_BACKEND) -> GenerateConfig:
+    """Resolve and check every input of a generate run (meshes, rig, scenario, quality, split,
+    backend: a backend that cannot run here is refused before anything is written)."""
     if quality not in QUALITIES:
         raise RimrError(f"generate: --quality must be one of {', '.join(QUALITIES)}, got {quality!r}")
     if not isinstance(seed, int) or seed < 0:
         raise RimrError(f"generate: --seed must be a non-negative integer, got {seed!r}")
+    if backend not in BACKENDS:
+        raise RimrError(f"generate: --backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    reason = get_backend(backend).unavailable_reason()
+    if reason is not None:
+        raise RimrError(f"generate: --backend {backend} cannot run here: {reason}")
     the_rig = _views_override(load_rig(rig), views)
     scen = load_scenario(scenario)
     trace = dataclasses.asdict(trace_settings(quality))
@@ -243,5 +261,5 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
     return GenerateConfig(
         meshes=entries, orientations=n_orient, rig_json=the_rig.to_json(), scenario=scen.to_dict(),
         quality=quality, seed=seed, shard_size=shard_size, test_orientations=test, trace=trace,
-        gt_points=gt_points, cache_cubes=cache_cubes,
+        gt_points=gt_points, cache_cubes=cache_cubes, backend=backend,
         sar_rig_json=sar_reference_rig(the_rig).to_json() if sar_reference else None)

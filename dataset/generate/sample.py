@@ -52,7 +52,7 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
     poses = rig.views.poses()  # V 4 4
     chash = config.config_hash
     assets: dict[int, meshio.MeshAsset] = {}
-    backend = get_backend("embree")
+    backend = get_backend(config.backend)
     static = {
         "radar/antennas": rig.virtual_positions_m.astype(np.float32),
         "radar/tx": rig.tx_positions_m.astype(np.float32),
@@ -66,7 +66,7 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
     trace_info = {k: v for k, v in dataclasses.asdict(settings).items() if k != "seed"}
     scene_attr = {"scenario": config.scenario, "trace": trace_info, "quality": config.quality,
                   "noise": {"model": "thermal", "power_w": thermal_noise_power_w(rig)},
-                  "gt_points": config.gt_points, "backend": "embree"}
+                  "gt_points": config.gt_points, "backend": config.backend}
 
     def asset(m: int) -> meshio.MeshAsset:
         if m not in assets:
@@ -84,7 +84,7 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
         scene, _ = build_scene(scenario, obj_asset, _seed_int(s_scene), rig, orientation=k)
         target = scene.by_id(scene.target_ids[0])
         caster = backend.build(scene)
-        depth_caster = camera.depth_caster(scene, "embree")
+        depth_caster = camera.depth_caster(scene, config.backend)
         noise_rng = np.random.default_rng(s_noise)
         noise_sar_rng = np.random.default_rng(s_noise_sar)
         view_seeds = [_seed_int(s) for s in s_trace.spawn(len(poses))]

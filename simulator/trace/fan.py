@@ -20,8 +20,9 @@ log = logging.getLogger(__name__)
 
 try:
     from . import shading as _shading
-except ImportError:  # numba missing: numpy throughout (tracer.py says so once)
-    _shading = None
+except ImportError as _exc:  # as in tracer.py: no silent numpy fallback
+    raise ImportError(f"rimr.simulator.trace: the ray fan's compiled kernels cannot be imported ({_exc}); "
+                      "install numba (pip install numba)") from _exc
 
 #: rows of the fan per compiled task when a new fan is built on the tracer's threads
 ROWS_PER_TASK = 64

@@ -29,14 +29,16 @@ bounce the Embree backend casts float32 rays on the calling thread (embreex rele
 the per-hit model runs in the compiled kernels of `simulator/trace/shading.py` (numba, GIL released);
 the returns are counted per chunk and written straight into the output arrays. Every ray is
 traced on its own and every stage keeps ray order, so the bytes do not depend on the threads or
-the chunks. `simulator/trace/tracer_numpy.py` is the same model in numpy (the tests' reference, and
-the path taken without numba).
+the chunks. `simulator/trace/tracer_numpy.py` is the same model in numpy (the tests' reference; numba is
+required, its absence is an ImportError). Casters say in `capabilities` whether they take float32
+primitive queries on the tracer's threads; the others get all the rays of a block per call.
 """
 from __future__ import annotations
 
 import logging
 import math
 import os
+import weakref
 from dataclasses import dataclass, replace
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
@@ -44,8 +46,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
 
-from .backends import RayCaster, resolve_caster
-from .backends.embree import default_threads
+from .backends import RayCaster, default_threads, resolve_caster
 from ..errors import RimrError
 from ..geometry import invert_pose, transform_points
 from ..radar.paths import PathSet
@@ -57,15 +58,13 @@ from .tracer_numpy import _LUT_SIZE, SQ_DEG_SR, speckle_phase  # noqa: F401 (spe
 
 try:
     from . import shading as _shading
-except ImportError as _exc:  # numba missing: the numpy reference path (same results, ~3x slower)
-    _shading = None
-    logging.getLogger(__name__).warning("numba not importable (%s): tracer uses its numpy path", _exc)
+except ImportError as _exc:  # a silent numpy fallback would hide broken kernels behind a slower tracer
+    raise ImportError(f"rimr.simulator.trace: the tracer's compiled kernels cannot be imported ({_exc}); "
+                      "install numba (pip install numba)") from _exc
 
 log = logging.getLogger(__name__)
 
 FOUR_PI = 4.0 * math.pi
-#: rays per block of the numpy reference path; blocks run on threads (numpy and embreex release the GIL)
-RAYS_PER_BLOCK = 32768
 #: the compiled path splits the fan into about this many chunks per thread (load balance) ...
 CHUNKS_PER_THREAD = 4
 #: ... of at least this many rays (per-call overhead)
@@ -145,9 +144,14 @@ def ray_fan(settings: TraceSettings) -> tuple[np.ndarray, np.ndarray]:
     return fan.ray_fan_and_gain(settings, None)[:2]
 
 
+#: per caster (built for one scene, so its triangles are fixed): {(frequency, diffuse override): tables};
+#: an entry goes with its caster
+_TABLES: "weakref.WeakKeyDictionary[RayCaster, dict]" = weakref.WeakKeyDictionary()
+
+
 def _triangle_tables(caster, scene: Scene, settings: TraceSettings, freq_hz: float) -> dict:
-    """Per-triangle material parameters and per-material Fresnel tables, cached on the caster."""
-    cache = caster.__dict__.setdefault("_rimr_trace_tables", {})
+    """Per-triangle material parameters and per-material Fresnel tables, cached per caster."""
+    cache = _TABLES.setdefault(caster, {})
     key = (freq_hz, settings.diffuse_fraction)
     if key not in cache:
         soup = scene.soup
@@ -213,7 +217,7 @@ def _trace_chunk(ctx: _Context, fan_arrays: tuple, lo: int, hi: int) -> list:
     (number of returns, the first arguments of `shading.emit_returns`), which writes them later."""
     dirs_s, omega, gain0, _ = fan_arrays
     caster, settings, tab, eye = ctx.caster, ctx.settings, ctx.tab, ctx.eye
-    fast = hasattr(caster, "intersect_prim")  # Embree: float32 rays in, primID out, on this thread
+    fast = caster.capabilities.prim_queries  # e.g. Embree: float32 rays in, primID out, on this thread
     out: list = [None] * settings.max_bounces
     n = hi - lo
     # ray state, world frame: origin, direction (float64, and the float32 copies the caster takes),
@@ -318,10 +322,10 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
     # every ray is traced on its own and each stage keeps ray order, so the output (bounce-major,
     # then ray order) and its bytes do not depend on how the rays are split into chunks and threads
     if _shading is not None and not _FORCE_NUMPY:
-        if hasattr(caster, "intersect_prim"):  # Embree: chunks on the threads
+        if caster.capabilities.prim_queries:  # e.g. Embree: chunks on the threads
             size = min(caster.block_rays, max(MIN_CHUNK_RAYS, -(-n // (CHUNKS_PER_THREAD * threads))))
         else:  # e.g. Mitsuba: every call is a kernel launch over all its rays
-            size = getattr(caster, "block_rays", RAYS_PER_BLOCK)
+            size = caster.block_rays
         fan_arrays = (dirs_s, omega, gain0, scale)
         edges = list(range(0, n, size)) + [n]
         jobs = list(zip(edges[:-1], edges[1:]))
@@ -333,7 +337,7 @@ def trace_paths(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, settings: T
         paths = _emit(ctx, pending, threads)
     else:
         weight0 = scale * gain0 * omega
-        block = getattr(caster, "block_rays", RAYS_PER_BLOCK)
+        block = caster.block_rays
         jobs = [(dirs_s[i:i + block], omega[i:i + block], weight0[i:i + block], gain0[i:i + block])
                 for i in range(0, n, block)]
         if threads > 1 and len(jobs) > 1:

@@ -1,9 +1,9 @@
 """Pure-numpy reference of the tracer's per-bounce work (the model of `simulator/trace/tracer.py`).
 
-The tracer runs the compiled kernels of `simulator/trace/shading.py`; this is the same model written with
-numpy array operations, kept as the reference the tests compare the kernels against and as the
-path taken where numba cannot be imported. `trace_block` traces one block of rays through all
-bounces and returns one PathSet (or None) per bounce.
+The tracer runs the compiled kernels of `simulator/trace/shading.py`; this is the same model written
+with numpy array operations, kept as the reference the tests compare the kernels against.
+`trace_block` traces one block of rays through all bounces and returns one PathSet (or None) per
+bounce.
 """
 from __future__ import annotations
 

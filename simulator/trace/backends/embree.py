@@ -14,7 +14,7 @@ import numpy as np
 
 from ...errors import RimrError
 from ...scene.scene import Scene
-from . import RayHits
+from . import Backend, Capabilities, RayCaster, RayHits, default_threads
 
 log = logging.getLogger(__name__)
 
@@ -23,24 +23,11 @@ MIN_RAYS_PER_THREAD = 8192
 _FAR = np.float32(1e30)
 
 
-def default_threads() -> int:
-    """Threads per caster: RIMR_RAY_THREADS, else the CPUs this process may use (at most 8)."""
-    env = os.environ.get("RIMR_RAY_THREADS")
-    if env:
-        try:
-            return max(1, int(env))
-        except ValueError:
-            raise RimrError(f"RIMR_RAY_THREADS={env!r} must be an integer") from None
-    try:
-        return max(1, min(8, len(os.sched_getaffinity(0))))
-    except AttributeError:  # not on Linux
-        return max(1, min(8, os.cpu_count() or 1))
-
-
-class EmbreeCaster:
+class EmbreeCaster(RayCaster):
     """Embree scene of one `Scene`; build once, query for every view."""
 
     name = "embree"
+    capabilities = Capabilities(prim_queries=True)
     #: the tracer runs blocks of this many rays on its threads (numpy and embreex release the GIL)
     block_rays = 32768
 
@@ -112,7 +99,7 @@ class EmbreeCaster:
         return np.concatenate([np.asarray(p) for p in parts]) != -1
 
 
-class EmbreeBackend:
+class EmbreeBackend(Backend):
     name = "embree"
 
     def __init__(self, threads: int | None = None) -> None:
@@ -120,3 +107,10 @@ class EmbreeBackend:
 
     def build(self, scene: Scene) -> EmbreeCaster:
         return EmbreeCaster(scene, self.threads)
+
+    def unavailable_reason(self) -> str | None:
+        try:
+            import embreex  # noqa: F401
+        except ImportError as exc:
+            return f"embreex is not importable ({exc}); pip install embreex"
+        return None

@@ -12,7 +12,7 @@ import numpy as np
 
 from ...errors import RimrError
 from ...scene.scene import Scene
-from . import RayHits
+from . import Backend, RayCaster, RayHits
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ def mitsuba_unavailable_reason() -> str | None:
     return None
 
 
-class MitsubaCaster:
+class MitsubaCaster(RayCaster):
     """Mitsuba scene of one `Scene`."""
 
     name = "mitsuba"
@@ -113,8 +113,11 @@ class MitsubaCaster:
         return np.array(self._scene.ray_test(self._rays(origins, directions, tmax)), bool)
 
 
-class MitsubaBackend:
+class MitsubaBackend(Backend):
     name = "mitsuba"
 
     def build(self, scene: Scene) -> MitsubaCaster:
         return MitsubaCaster(scene)
+
+    def unavailable_reason(self) -> str | None:
+        return mitsuba_unavailable_reason()
