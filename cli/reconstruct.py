@@ -14,6 +14,7 @@ import click
 import numpy as np
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import atomic_file
 
 from .training import choose_device
 
@@ -123,5 +124,6 @@ def _preview(result: dict, path: Path) -> None:
         ax.set_box_aspect(np.maximum(np.ptp(p, axis=0), 1e-3))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)

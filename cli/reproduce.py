@@ -23,6 +23,7 @@ from typing import Any, Callable
 import click
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import write_json
 
 EXPERIMENTS = ("cars", "lbox")
 SCALES = ("smoke", "small", "paper")
@@ -74,9 +75,7 @@ class Steps:
         self.this_run: dict[str, dict] = {}
 
     def _save(self) -> None:
-        tmp = self.path.with_name(STATE_FILE + ".tmp")
-        tmp.write_text(json.dumps(self.state, indent=1, sort_keys=True) + "\n")
-        tmp.replace(self.path)
+        write_json(self.path, self.state, indent=1, sort_keys=True)
 
     def run(self, name: str, args: list[str], upstream: list[str], outputs: list[Path],
             action: Callable[[bool], None], inputs: Any = None) -> str:

@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import logging
-import os
 import tomllib
 from pathlib import Path
 
 import click
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -54,16 +54,8 @@ def write_files(out: Path, files: dict[str, bytes]) -> None:
             stale = {e.get("file", "") for e in tomllib.loads(old.read_text()).values() if isinstance(e, dict)}
         except (tomllib.TOMLDecodeError, UnicodeDecodeError):
             stale = set()
-    order = sorted(files, key=lambda n: (n == SIDECAR, n))
-    for name in order:
-        tmp = out / f".{name}.tmp-{os.getpid()}"
-        try:
-            with open(tmp, "wb") as fh:
-                fh.write(files[name])
-            os.replace(tmp, out / name)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+    for name in sorted(files, key=lambda n: (n == SIDECAR, n)):
+        write_bytes(out / name, files[name])
     for name in sorted(stale - set(files)):
         if name and "/" not in name and (out / name).is_file():
             (out / name).unlink()

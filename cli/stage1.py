@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import write_json, write_text
 
 from .training import choose_device, progress, resume_and_fit, training_options
 
@@ -279,6 +280,6 @@ def evaluate_command(checkpoint, data, split, out, classical_method, tolerance, 
                    step=int(ckpt["step"]), data=str(data), classical_method=classical_method,
                    depth_tolerance_m=tolerance, convention=convention,
                    paper={n: dict(zip([c[0] for c in COLUMNS], r)) for n, r in PAPER_TABLE_I.items()})
-        (out / "metrics.json").write_text(json.dumps(_no_nan(doc), indent=2) + "\n")
-        (out / "metrics.md").write_text(table + "\n\n" + convention + "\n")
+        write_json(out / "metrics.json", _no_nan(doc), indent=2)
+        write_text(out / "metrics.md", table + "\n\n" + convention + "\n")
         click.echo(f"rimr: wrote {out / 'metrics.json'}", err=True)

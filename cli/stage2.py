@@ -1,13 +1,13 @@
 """rimr train / predict / evaluate stage2: four depth views -> dense point cloud."""
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import click
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import write_json, write_text
 
 from .training import choose_device, progress, resume_and_fit, training_options
 
@@ -246,8 +246,6 @@ def evaluate_command(checkpoints, more_checkpoints, data, split, out, voxel_size
     table = markdown_table(results)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        tmp = out / "metrics.json.tmp"
-        tmp.write_text(json.dumps(results, indent=2) + "\n")
-        tmp.replace(out / "metrics.json")
-        (out / "metrics.md").write_text(table)
+        write_json(out / "metrics.json", results, indent=2)
+        write_text(out / "metrics.md", table)
     click.echo(table)

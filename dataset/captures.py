@@ -28,9 +28,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +36,7 @@ from rimr.simulator.radar.dca1000 import read_capture, write_capture
 from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import look_at
 from rimr.simulator.radar.rig import Rig, load_rig
-from rimr.simulator.files import read_toml
+from rimr.simulator.files import atomic_folder, read_toml, sha256_file
 
 from .shards import open_dataset, write_manifest, write_shard
 
@@ -174,24 +171,16 @@ def import_captures(folder: str | Path, out: str | Path, *, overwrite: bool = Fa
         log.warning("some samples have depth images and some do not: depth is left out")
 
     source = {"kind": "captures", "folder": str(folder.resolve()),
-              "captures_toml_sha256": hashlib.sha256(index_path.read_bytes()).hexdigest()}
+              "captures_toml_sha256": sha256_file(index_path)}
     config_hash = hashlib.sha256(json.dumps(source, sort_keys=True).encode()).hexdigest()[:16]
     attrs = {"rig": rig.to_json(), "scene": json.dumps({"scenario": "real-captures"}),
              "generator": json.dumps({"tool": "rimr-sim import-captures", "config_hash": config_hash,
                                       **source}, sort_keys=True)}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_folder(out, replace=out.exists()) as tmp:  # a non-empty one was refused above
         digest = write_shard(tmp / "shard-00000.h5", arrays, attrs)
         write_manifest(tmp, [{"file": "shard-00000.h5", "num_samples": len(samples), "sha256": digest}],
                        config_hash=config_hash, split=[str(s.get("split", "test")) for s in samples],
                        extra={"source": source})
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
@@ -199,14 +188,20 @@ def export_captures(dataset: str | Path, out: str | Path, samples: list[int] | N
                     *, depth_format: str = "png") -> Path:
     """Write samples of a dataset as a capture folder: what a real four-view rig would record."""
     ds = open_dataset(dataset)
-    rig = ds.rig
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise RimrError(f"{out}: output folder exists and is not empty")
     if depth_format not in ("png", "npy"):
         raise RimrError(f"depth format must be png or npy, got {depth_format!r}")
-    out.mkdir(parents=True, exist_ok=True)
     samples = list(range(len(ds))) if samples is None else samples
+    with atomic_folder(out, replace=out.exists()) as tmp:
+        _export(ds, tmp, samples, depth_format, Path(dataset))
+    return out
+
+
+def _export(ds, out: Path, samples: list[int], depth_format: str, dataset: Path) -> None:
+    """Write the capture folder's files into `out` (a fresh temporary folder)."""
+    rig = ds.rig
     has_depth = ds.has("camera/depth")
     lines = [f"# exported by rimr-sim export-captures from {Path(dataset).resolve()}",
              f"depth_png_scale_m = {DEFAULT_PNG_SCALE_M}", ""]
@@ -238,4 +233,3 @@ def export_captures(dataset: str | Path, out: str | Path, samples: list[int] | N
             lines.append("  sensor_to_world = " + json.dumps(np.round(pose, 7).tolist()))
         lines.append("")
     (out / CAPTURES_FILE).write_text("\n".join(lines))
-    return out

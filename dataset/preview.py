@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import atomic_file
 
 from .backproject import depth_to_points
 from .shards import open_dataset, read_manifest
@@ -231,6 +232,7 @@ def preview(root: str | Path, index: int, out: str | Path) -> Path:
             fig.colorbar(im, ax=ax, label="depth [m]", shrink=0.9, pad=0.01)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=80)
+    with atomic_file(out) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
     plt.close(fig)
     return out

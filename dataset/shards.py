@@ -12,7 +12,6 @@ S are "per-sample"; the static ones (`*/antennas`, `*/tx`, `*/rx`, `camera/intri
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -24,6 +23,7 @@ import h5py
 import numpy as np
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import atomic_file, sha256_file, write_json
 
 log = logging.getLogger(__name__)
 
@@ -73,14 +73,6 @@ def is_static(key: str) -> bool:
     """True for arrays without a sample axis (antenna positions, camera intrinsics)."""
     return key in _STATIC_KEYS or (key.partition("/")[0].startswith("radar")
                                     and key.rpartition("/")[2] in _STATIC_LEAVES)
-
-
-def sha256_file(path: str | Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -157,14 +149,14 @@ def write_shard(path: str | Path, arrays: Mapping[str, np.ndarray], attrs: Mappi
 
     `arrays` maps HDF5 paths to arrays (see CONTRACT); string arrays are stored as variable-length
     UTF-8. `attrs` holds the root attributes (`rig`, `scene`, `generator`; dicts are stored as sorted
-    JSON); `schema_version` is added. The file is written as `<path>.<pid>.tmp` and renamed, so a crash
-    leaves no file under the final name. The same input gives the same bytes.
+    JSON); `schema_version` is added. The file is written under a temporary name and renamed
+    (`files.atomic_file`), so a crash leaves no file under the final name. The same input gives the
+    same bytes.
     """
     path = Path(path)
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     _check_arrays(arrays)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_file(path) as tmp:
         with h5py.File(tmp, "w", libver=LIBVER, track_order=False) as f:
             f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
             for name in sorted(attrs):
@@ -182,24 +174,10 @@ def write_shard(path: str | Path, arrays: Mapping[str, np.ndarray], attrs: Mappi
                 else:
                     group.create_dataset(leaf, data=value, track_times=False, **_storage(key, value))
         digest = sha256_file(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return digest
 
 
 # ---------------------------------------------------------------------------------------------
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(json.dumps(data, sort_keys=True, indent=1) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def write_manifest(root: str | Path, shards: Sequence[Mapping[str, Any]], *, config_hash: str,
                    split: Sequence[str] | None = None, extra: Mapping[str, Any] | None = None,
                    name: str = MANIFEST_NAME) -> Path:
@@ -234,9 +212,7 @@ def write_manifest(root: str | Path, shards: Sequence[Mapping[str, Any]], *, con
         "shards": entries,
         "split": list(split) if split is not None else None,
     })
-    path = root / name
-    _write_json_atomic(path, data)
-    return path
+    return write_json(root / name, data, sort_keys=True, indent=1)
 
 
 def read_manifest(root: str | Path, name: str = MANIFEST_NAME) -> dict[str, Any]:

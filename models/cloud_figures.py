@@ -7,7 +7,6 @@ limits so sizes compare across columns.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import matplotlib
@@ -15,6 +14,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from rimr.simulator.files import atomic_file  # noqa: E402
 
 VIEWS = ("3d", "front", "left", "top")
 _AXES = {"front": (1, 2), "left": (0, 2), "top": (0, 1)}
@@ -82,8 +83,7 @@ def plot_cloud_rows(rows: list[dict[str, np.ndarray]], path: str | Path, titles=
     four rows (3-D, front, left, top) by three columns (input | output | GT). Returns the path."""
     path = Path(path)
     fig = _figure(rows, titles, point_size, dpi)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=dpi)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
     return path

@@ -5,12 +5,12 @@ optionally uchar red, green, blue; other files raise RimrError naming the file a
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import write_bytes
 
 _XYZ = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
 _RGB = [("red", "u1"), ("green", "u1"), ("blue", "u1")]
@@ -41,12 +41,7 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
     if colors is not None:
         header += [f"property uchar {n}" for n, _ in _RGB]
     header += ["end_header"]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(rec.tobytes())
-    os.replace(tmp, path)
-    return path
+    return write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + rec.tobytes())
 
 
 _TYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from rimr.simulator.files import atomic_file, write_text
+
 #: the paper's Table I (its own data)
 PAPER_TABLE_I = [
     ("3DRIMR-Cars (paper)", ["16 cm", "84 cm", "37 cm", "10 cm", "4.8°", "1.9 %", "15.4 %"]),
@@ -126,7 +128,8 @@ def stage1_figure(data: Path, pred: Path, path: Path, max_columns: int = 4, spli
             axes[r, c].set_yticks([])
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
     return path
 
@@ -158,11 +161,7 @@ def write_report(out: Path, *, experiment: str, scale: str, command: str, revisi
     for name, s in steps.items():
         lines.append(f"| {name} | {s.get('seconds', 0.0):.1f} | {'yes' if s.get('skipped') else 'no'} | "
                      f"{str(s.get('revision', 'not recorded'))[:12]} |")
-    path = out / "report.md"
-    tmp = path.with_name("report.md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
-    return path
+    return write_text(out / "report.md", "\n".join(lines) + "\n")
 
 
 def load_json(path: Path) -> dict:

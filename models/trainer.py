@@ -35,7 +35,6 @@ environment, wraps the networks in DDP, splits the data with DistributedSampler 
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import math
 import os
@@ -53,6 +52,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import atomic_file, write_json
 
 from .config import Config
 
@@ -149,12 +149,6 @@ def _worker_init(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
-
-
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -277,7 +271,8 @@ class Trainer:
         if not self.dist.is_main:
             return None
         path = self.run_dir / "checkpoint.pt"
-        _atomic_save(self.state_dict(), path)
+        with atomic_file(path) as tmp:
+            torch.save(self.state_dict(), tmp)
         return path
 
     # ------------------------------------------------------------------------------- loop
@@ -348,7 +343,7 @@ class Trainer:
         end = self.total_steps if max_steps is None else min(max_steps, self.total_steps)
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            (self.run_dir / "config.json").write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
+            write_json(self.run_dir / "config.json", self.config.to_dict(), indent=2)
         cfg = self.config.train
         last: dict[str, float] = {}
         t0, s0 = time.perf_counter(), self.step
@@ -405,6 +400,7 @@ class Trainer:
         from PIL import Image
         folder = self.run_dir / "images"
         folder.mkdir(exist_ok=True)
-        Image.fromarray(np.asarray(image, np.uint8)).save(folder / f"step-{self.step:07d}.png")
+        with atomic_file(folder / f"step-{self.step:07d}.png") as tmp:
+            Image.fromarray(np.asarray(image, np.uint8)).save(tmp, format="PNG")
         if self._tb is not None:
             self._tb.add_image("snapshot", np.asarray(image), self.step, dataformats="HWC")

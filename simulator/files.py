@@ -1,10 +1,25 @@
-"""Reading the TOML and JSON files users hand over, with the project's one-line errors."""
+"""Files in and out: the TOML and JSON files users hand over, and every file the project writes.
+
+Reading: a malformed or non-UTF-8 file is one `RimrError` line naming the file.
+
+Writing: `atomic_file(path)` yields a temporary path beside `path` (`<name>.<pid>.tmp`, same folder,
+so the rename cannot cross file systems); when the block ends normally the temporary replaces `path`
+in one rename, and when it raises (Ctrl-C included) the temporary is removed. `atomic_folder(path)`
+does the same for a whole folder. A reader therefore sees the old file or the new one, never half a
+file; a process killed outright (SIGKILL) can leave a `*.tmp`, which its next run removes where it
+knows the names (generate does).
+"""
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
+import os
+import shutil
+import tempfile
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from .errors import RimrError
 
@@ -25,3 +40,68 @@ def read_json(path: str | Path, error: type[RimrError] = RimrError) -> Any:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise error(f"{path}: not valid JSON ({exc})") from None
+
+
+def temporary_name(path: str | Path) -> Path:
+    """The temporary that `atomic_file` writes for `path` in this process."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.{os.getpid()}.tmp")
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path to write; it replaces `path` if the block succeeds, else it is removed."""
+    path = Path(path)
+    tmp = temporary_name(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write a text file (UTF-8) atomically."""
+    with atomic_file(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write a binary file atomically."""
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def write_json(path: str | Path, data: Any, **dumps: Any) -> Path:
+    """Write `json.dumps(data, **dumps)` and a final newline atomically."""
+    return write_text(path, json.dumps(data, **dumps) + "\n")
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | Path, *, replace: bool = False) -> Iterator[Path]:
+    """Yield an empty temporary folder beside `path`; on success it becomes `path`, else it is removed.
+
+    An existing `path` is an error unless `replace`, which removes it just before the rename (the
+    old folder is kept if the block fails)."""
+    path = Path(path)
+    if path.exists() and not replace:
+        raise RimrError(f"{path}: already exists")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        if path.exists():
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from rimr.cli.sim import main
-from rimr.dataset.shards import read_manifest, sha256_file
+from rimr.dataset.shards import read_manifest
+from rimr.simulator.files import sha256_file
 from rimr.simulator.radar.dca1000 import read_capture
 
 

@@ -203,7 +203,8 @@ def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None
             category = asset.category
         else:
             category = str(hints.get("category", "generic"))
-        h = hashlib.sha256(f.read_bytes())
+        with open(f, "rb") as fh:
+            h = hashlib.file_digest(fh, "sha256")
         h.update(json.dumps(hints, sort_keys=True).encode())
         entries.append(MeshEntry(name, str(f.resolve()), category, h.hexdigest(), hints))
     return tuple(entries)

@@ -7,8 +7,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import atomic_file, sha256_file
 
-from ..shards import read_manifest, sha256_file, write_manifest
+from ..shards import read_manifest, write_manifest
 
 
 def merge_datasets(inputs: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
@@ -45,12 +46,11 @@ def merge_datasets(inputs: Sequence[str | Path], out: str | Path) -> dict[str, A
             if not src.is_file() or sha256_file(src) != entry["sha256"]:
                 raise RimrError(f"{src}: missing or does not match its manifest sha256")
             if src.resolve() != dst.resolve():
-                tmp = dst.with_name(f"{dst.name}.{os.getpid()}.tmp")
-                try:
-                    os.link(src, tmp)
-                except OSError:
-                    shutil.copyfile(src, tmp)
-                os.replace(tmp, dst)
+                with atomic_file(dst) as tmp:
+                    try:
+                        os.link(src, tmp)
+                    except OSError:
+                        shutil.copyfile(src, tmp)
             entries[j] = dict(entry)
     first = parts[0][1]
     total = int(first.get("total_shards", len(entries)))

@@ -19,9 +19,10 @@ from typing import Any
 import h5py
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import sha256_file
 from rimr.simulator.provenance import code_revision, package_version
 
-from ..shards import sha256_file, write_manifest
+from ..shards import write_manifest
 from .config import GenerateConfig
 
 

@@ -26,7 +26,7 @@ import numpy as np
 from ..errors import RimrError
 from .rig import Rig
 from .signal import dequantize_adc, quantize_adc
-from ..files import read_json
+from ..files import read_json, write_bytes, write_text
 
 SIDECAR_FORMAT = "rimr-dca1000"
 SIDECAR_VERSION = 1
@@ -113,11 +113,8 @@ def write_codes(bin_path: str | Path, codes: np.ndarray, meta: dict[str, Any]) -
                         f"{c.dtype} {c.shape}")
     words = _interleave(c).astype("<i2", copy=False)
     side = sidecar_path(path)
-    tmp_bin, tmp_side = path.with_name(path.name + ".tmp"), side.with_name(side.name + ".tmp")
-    tmp_bin.write_bytes(words.tobytes())
-    tmp_side.write_text(json.dumps(meta, indent=1, sort_keys=True))
-    tmp_bin.replace(path)
-    tmp_side.replace(side)
+    write_bytes(path, words.tobytes())
+    write_text(side, json.dumps(meta, indent=1, sort_keys=True))
     return path, side
 
 

@@ -6,6 +6,7 @@ Embree traverses in float32; hit distances are recomputed in float64 from the hi
 """
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -110,7 +111,7 @@ class EmbreeBackend(Backend):
 
     def unavailable_reason(self) -> str | None:
         try:
-            import embreex  # noqa: F401
+            importlib.import_module("embreex")
         except ImportError as exc:
             return f"embreex is not importable ({exc}); pip install embreex"
         return None
