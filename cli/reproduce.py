@@ -15,8 +15,7 @@ import shlex
 import shutil
 import subprocess
 import time
-import tomllib
-from importlib import resources
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -24,6 +23,7 @@ import click
 
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_json
+from rimr.simulator.presets import PresetKind, build_dataclass, load
 
 EXPERIMENTS = ("cars", "lbox")
 SCALES = ("smoke", "small", "paper")
@@ -31,14 +31,57 @@ STATE_FILE = "steps.json"
 _REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_plan(experiment: str, scale: str) -> dict[str, Any]:
-    text = (resources.files("rimr.models") / "presets" / "reproduce.toml").read_text()
-    plans = tomllib.loads(text)
-    try:
-        return dict(plans[experiment][scale])
-    except KeyError:
-        raise KeyError(f"no reproduction plan {experiment}/{scale}; plans: "
-                       + ", ".join(f"{e}/{s}" for e in plans for s in plans[e])) from None
+@dataclass(frozen=True)
+class StagePlan:
+    """How the plan trains one stage (the `[stage1]` and `[stage2]` tables)."""
+
+    config: str  #: training config preset or file
+    steps: int = 0  #: stop after this many steps; 0 = the config's epochs
+    set: tuple[str, ...] = ()  #: `--set KEY=VALUE` overrides
+    #: Stage 1 only: `--flying-pixel-jump-m` of its predict and evaluate steps (None = the checkpoint's)
+    flying_pixel_jump_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise RimrError(f"steps must be >= 0, got {self.steps}")
+
+
+@dataclass(frozen=True)
+class ReproducePlan:
+    """What `rimr reproduce EXPERIMENT --scale SCALE` generates and trains (cli/presets/*.toml)."""
+
+    meshes: str  #: mesh folder, relative to the repository root or the current folder
+    scenario: str
+    rig: str
+    quality: str
+    orientations: int
+    stage1: StagePlan
+    stage2: StagePlan
+    variants: tuple[str, ...]
+    test_fraction: float | None = None  #: share of orientations in the test split ...
+    split: str | None = None  #: ... or a split preset (exactly one of the two)
+    eval_max_views: int = 0  #: Stage-1 evaluation on at most this many views; 0 = all
+
+    def __post_init__(self) -> None:
+        if (self.split is None) == (self.test_fraction is None):
+            raise RimrError(f"give exactly one of split and test_fraction, got {self.split!r} and "
+                            f"{self.test_fraction!r}")
+        if self.stage2.flying_pixel_jump_m is not None:
+            raise RimrError("stage2.flying_pixel_jump_m: only Stage 1 predicts depth")
+        if not self.variants:
+            raise RimrError("variants: name at least one Stage-2 variant")
+
+    def stage(self, name: str) -> StagePlan:
+        return {"stage1": self.stage1, "stage2": self.stage2}[name]
+
+
+#: the reproduction plans shipped in cli/presets/, named EXPERIMENT-SCALE
+PLANS = PresetKind("reproduction plan", "rimr.cli")
+
+
+def load_plan(experiment: str, scale: str) -> ReproducePlan:
+    data, source = load(PLANS, f"{experiment}-{scale}")
+    return build_dataclass(ReproducePlan, data, source)
 
 
 def _resolve_meshes(value: str) -> Path:
@@ -130,12 +173,17 @@ def _invoke(group: click.Group, args: list[str]) -> None:
 def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> None:
     """Generate the dataset, train Stage 1, predict depth, train the Stage-2 variants, evaluate, report."""
     from rimr.models.report import load_json, stage1_figure, write_report
+    from rimr.models.stage2 import VARIANTS
 
     from .main import cli as rimr_cli
     from .sim import cli as sim_cli
 
     plan = load_plan(experiment, scale)
-    mesh_dir = Path(meshes).resolve() if meshes else _resolve_meshes(plan["meshes"])
+    unknown = sorted(set(plan.variants) - set(VARIANTS))
+    if unknown:
+        raise RimrError(f"reproduction plan {experiment}-{scale}: variants {unknown} unknown; known: "
+                        f"{', '.join(sorted(VARIANTS))}")
+    mesh_dir = Path(meshes).resolve() if meshes else _resolve_meshes(plan.meshes)
     if not mesh_dir.exists():
         raise RimrError(f"{mesh_dir}: mesh folder not found")
     out = out.resolve()
@@ -145,24 +193,24 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
                          + (["--meshes", meshes] if meshes else []) + ["--seed", str(seed)])
     data, stage1, pred1 = out / "data", out / "stage1", out / "pred1"
 
-    gen = ["generate", "--meshes", str(mesh_dir), "--out", str(data), "--orientations", str(plan["orientations"]),
-           "--quality", plan["quality"], "--rig", plan["rig"], "--scenario", plan["scenario"], "--seed", str(seed),
+    gen = ["generate", "--meshes", str(mesh_dir), "--out", str(data), "--orientations", str(plan.orientations),
+           "--quality", plan.quality, "--rig", plan.rig, "--scenario", plan.scenario, "--seed", str(seed),
            "--workers", str(workers)]
-    gen += ["--split", plan["split"]] if "split" in plan else ["--test-fraction", str(plan["test_fraction"])]
+    gen += ["--split", plan.split] if plan.split else ["--test-fraction", str(plan.test_fraction)]
     from rimr.dataset.generate import build_config
-    gen_config = build_config([mesh_dir], orientations=plan["orientations"], rig=plan["rig"],
-                              scenario=plan["scenario"], seed=seed, quality=plan["quality"],
-                              split=plan.get("split"), test_fraction=plan.get("test_fraction"), check_meshes=False)
+    gen_config = build_config([mesh_dir], orientations=plan.orientations, rig=plan.rig, scenario=plan.scenario,
+                              seed=seed, quality=plan.quality, split=plan.split, test_fraction=plan.test_fraction,
+                              check_meshes=False)
     steps.run("generate", gen, [], [data / "manifest.json"], lambda resume: _invoke(sim_cli, gen),
               inputs=gen_config.config_hash)
 
     def overrides(stage: str) -> list[str]:
-        return plan[f"{stage}_set"] + ([f"train.device={device}"] if device != "auto" else [])
+        return list(plan.stage(stage).set) + ([f"train.device={device}"] if device != "auto" else [])
 
     def train_args(stage: str, data_dir: Path, run: Path, extra: list[str]) -> list[str]:
-        args = ["train", stage, "--data", str(data_dir), "--out", str(run), "--config", plan[f"{stage}_config"]]
-        if plan[f"{stage}_steps"]:
-            args += ["--max-steps", str(plan[f"{stage}_steps"])]
+        args = ["train", stage, "--data", str(data_dir), "--out", str(run), "--config", plan.stage(stage).config]
+        if plan.stage(stage).steps:
+            args += ["--max-steps", str(plan.stage(stage).steps)]
         for kv in overrides(stage):
             args += ["--set", kv]
         return args + extra
@@ -176,25 +224,25 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
     def resolved(stage: str) -> dict:
         """The training config the preset name and overrides stand for (so an edited preset retrains)."""
         from rimr.models.config import load_config
-        return load_config(plan[f"{stage}_config"], overrides(stage), stage=stage).to_dict()
+        return load_config(plan.stage(stage).config, overrides(stage), stage=stage).to_dict()
 
     t1 = train_args("stage1", data, stage1, [])
     steps.run("train-stage1", t1, ["generate"], [stage1], trainer(t1, stage1),
               inputs=resolved("stage1"))
     stage1_opts = []
-    if "stage1_flying_pixel_jump_m" in plan:
-        stage1_opts = ["--flying-pixel-jump-m", str(plan["stage1_flying_pixel_jump_m"])]
+    if plan.stage1.flying_pixel_jump_m is not None:
+        stage1_opts = ["--flying-pixel-jump-m", str(plan.stage1.flying_pixel_jump_m)]
     p1 = ["predict", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--out", str(pred1),
           "--device", device, *stage1_opts]
     steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _invoke(rimr_cli, p1))
     e1 = ["evaluate", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--split", "test",
           "--out", str(out / "eval1"), "--device", device, *stage1_opts]
-    if plan.get("eval_max_views"):
-        e1 += ["--max-items", str(plan["eval_max_views"])]
+    if plan.eval_max_views:
+        e1 += ["--max-items", str(plan.eval_max_views)]
     steps.run("evaluate-stage1", e1, ["train-stage1"], [out / "eval1" / "metrics.json"], lambda r: _invoke(rimr_cli, e1))
 
     runs = []
-    for variant in plan["variants"]:
+    for variant in plan.variants:
         run = out / f"stage2-{variant}"
         t2 = train_args("stage2", pred1, run, ["--variant", variant])
         steps.run(f"train-stage2-{variant}", t2, ["predict-stage1"], [run], trainer(t2, run),
@@ -202,11 +250,11 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
         runs.append(run)
     e2 = ["evaluate", "stage2", *sum((["--checkpoint", str(r / "checkpoint.pt")] for r in runs), []),
           "--data", str(pred1), "--split", "test", "--out", str(out / "eval2"), "--device", device]
-    steps.run("evaluate-stage2", e2, [f"train-stage2-{v}" for v in plan["variants"]] + ["predict-stage1"],
+    steps.run("evaluate-stage2", e2, [f"train-stage2-{v}" for v in plan.variants] + ["predict-stage1"],
               [out / "eval2" / "metrics.json"], lambda r: _invoke(rimr_cli, e2))
 
     eval2 = load_json(out / "eval2" / "metrics.json")
-    best = min(plan["variants"], key=lambda v: eval2.get(v, {}).get("chamfer_m", {}).get("mean", float("inf")))
+    best = min(plan.variants, key=lambda v: eval2.get(v, {}).get("chamfer_m", {}).get("mean", float("inf")))
     clouds = out / "clouds"
     p2 = ["predict", "stage2", "--checkpoint", str(out / f"stage2-{best}" / "checkpoint.pt"), "--data", str(pred1),
           "--split", "test", "--out", str(clouds), "--with-input", "--figures", "2", "--device", device]

@@ -17,13 +17,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-import typing
-from dataclasses import dataclass, field, fields
-from importlib import resources
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.presets import PresetKind, build_dataclass, check_keys, load
 
 
 class ConfigError(RimrError):
@@ -123,15 +122,13 @@ class Config:
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> "Config":
         if not isinstance(data, dict) or "stage" not in data:
             raise ConfigError(f"{source}: missing 'stage = \"...\"'")
-        unknown = set(data) - {"stage", "task", "optim", "train", "base"}
-        if unknown:
-            raise ConfigError(f"{source}: unknown top-level key(s) {sorted(unknown)}; "
-                              "expected stage, task, optim, train")
+        check_keys(data, ("stage", "task", "optim", "train"), source, error=ConfigError)
         stage = data["stage"]
         task_cls = task_config_class(stage)
-        return cls(stage=stage, task=_build(task_cls, data.get("task", {}), f"{source}: task"),
-                   optim=_build(OptimConfig, data.get("optim", {}), f"{source}: optim"),
-                   train=_build(TrainConfig, data.get("train", {}), f"{source}: train"), source=source)
+        return cls(stage=stage, task=build_dataclass(task_cls, data.get("task", {}), source, "task", ConfigError),
+                   optim=build_dataclass(OptimConfig, data.get("optim", {}), source, "optim", ConfigError),
+                   train=build_dataclass(TrainConfig, data.get("train", {}), source, "train", ConfigError),
+                   source=source)
 
     def replace(self, overrides: dict[str, Any]) -> "Config":
         """A copy with dotted-key overrides applied (`{"optim.lr": 1e-4}`)."""
@@ -147,61 +144,12 @@ def _check_positive(owner: str, **values: float) -> None:
             raise ConfigError(f"{owner}.{name} must be a positive number, got {value!r}")
 
 
-def _coerce(value: Any, annotation: Any, where: str) -> Any:
-    """Check / convert one TOML value against a dataclass field annotation."""
-    origin = typing.get_origin(annotation)
-    args = typing.get_args(annotation)
-    if annotation is Any:
-        return value
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where} must be a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], where) for v in value)
-        if len(args) != len(value):
-            raise ConfigError(f"{where} must have {len(args)} entries, got {list(value)!r}")
-        return tuple(_coerce(v, a, where) for v, a in zip(value, args))
-    if annotation is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if annotation is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer, got {value!r}")
-        return value
-    if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    if annotation is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    return value
-
-
-def _build(cls: type, table: Any, where: str) -> Any:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where} must be a table, got {table!r}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in fields(cls) if f.init}
-    unknown = set(table) - names
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(names))}")
-    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in table.items()}
-    try:
-        return cls(**kwargs)
-    except ConfigError as exc:
-        raise ConfigError(f"{where.split(':')[0]}: {exc}") from None
-
-
 def _set_dotted(data: dict, key: str, value: Any, source: str) -> None:
     parts = key.split(".")
     if len(parts) != 2 or parts[0] not in ("task", "optim", "train"):
         raise ConfigError(f"override {key!r}: expected task.NAME, optim.NAME or train.NAME")
     table = data.setdefault(parts[0], {})
-    if parts[1] not in table:
-        raise ConfigError(f"override {key!r}: unknown key; known: {', '.join(sorted(table))}")
+    check_keys({parts[1]: value}, table, f"--set {key}", parts[0], ConfigError)
     table[parts[1]] = value
 
 
@@ -217,45 +165,21 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
+#: the training configs shipped in models/presets/
+TRAINING_PRESETS = PresetKind("training config", "rimr.models", error=ConfigError)
+
+
 def preset_names() -> list[str]:
-    root = resources.files("rimr.models") / "presets"
-    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
-
-
-def _read(name_or_path: str | Path, stage: str | None) -> tuple[dict, str]:
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.is_file():  # a folder named like a preset is not a config file
-        if not path.is_file():
-            raise ConfigError(f"{path}: config file not found")
-        text, source = path.read_text(), str(path)
-    else:
-        names = preset_names()
-        candidates = ([f"{stage}-{name_or_path}"] if stage else []) + [str(name_or_path)]
-        hit = next((c for c in candidates if c in names), None)
-        if hit is None:
-            raise ConfigError(f"config {name_or_path!r}: no such file or preset; presets: {', '.join(names)}")
-        text = (resources.files("rimr.models") / "presets" / f"{hit}.toml").read_text()
-        source = f"preset {hit}"
-    try:
-        return tomllib.loads(text), source
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: invalid TOML: {exc}") from None
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
+    return TRAINING_PRESETS.names()
 
 
 def load_config(name_or_path: str | Path, overrides: dict[str, Any] | list[str] | None = None,
                 stage: str | None = None) -> Config:
-    """Load a preset name or a TOML file (which may say `base = "<preset>"`), then apply overrides."""
-    data, source = _read(name_or_path, stage)
-    if "base" in data:
-        base, _ = _read(data["base"], stage or data.get("stage"))
-        data = _merge(base, {k: v for k, v in data.items() if k != "base"})
+    """Load a preset name or a TOML file (which may say `base = "<preset or file>"`), then apply
+    overrides. With `stage`, a preset name is tried with the stage prefix first (`cpu` ->
+    `stage1-cpu`), also for the bases of a file."""
+    data, source = load(TRAINING_PRESETS, name_or_path,
+                        aliases=lambda name: ([f"{stage}-{name}"] if stage else []) + [name])
     if stage is not None and data.get("stage") != stage:
         raise ConfigError(f"{source}: is for stage {data.get('stage')!r}, not {stage!r}")
     cfg = Config.from_dict(data, source)

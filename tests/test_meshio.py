@@ -97,7 +97,7 @@ def test_bad_files_name_the_file(tmp_path):
     with pytest.raises(RimrError, match="empty.obj"):
         load_mesh(empty)
     (tmp_path / "meshes.toml").write_text('[x]\nfile = "a.obj"\ncolour = "red"\n')
-    with pytest.raises(RimrError, match=r"meshes.toml: \[x\] unknown key"):
+    with pytest.raises(RimrError, match=r"meshes.toml: unknown key\(s\) \['colour'\] in \[x\] \(known: "):
         read_sidecar(tmp_path)
 
 

@@ -66,7 +66,7 @@ def _toml(tmp_path, text, name="rig.toml"):
     ("[array]\ngrid_unit_wavelengths = 0.6\n", "grid_unit_wavelengths = 0.6"),
     ("[chirp]\nsample_rate_hz = 1.0e6\n", "max range 5.00 m is shorter than the scene"),
     ("[chirp]\nfoo = 1\n", "unknown key(s) ['foo'] in [chirp]"),
-    ("[radar]\nx = 1\n", "unknown rig section 'radar'"),
+    ("[radar]\nx = 1\n", "unknown key(s) ['radar'] (known: antenna, array"),
 ])
 def test_bad_configs_are_refused_with_the_value_named(tmp_path, text, needle):
     path = _toml(tmp_path, text)

@@ -189,7 +189,7 @@ def test_presets_overrides_and_errors(tmp_path):
         load_config("paper", ["optim.lr=-1"], stage="stage1")
     with pytest.raises(ConfigError, match="must be an integer"):
         load_config("paper", ["optim.batch_size=2.5"], stage="stage1")
-    with pytest.raises(ConfigError, match="no such file or preset"):
+    with pytest.raises(KeyError, match="unknown training config preset 'nope'; presets: stage1-cpu, stage1-paper"):
         load_config("nope", stage="stage1")
     f = tmp_path / "mine.toml"
     f.write_text('base = "stage1-cpu"\nstage = "stage1"\n[optim]\nepochs = 3\ndecay_epochs = 1\n')

@@ -10,14 +10,11 @@ elevation) pairs: azimuth grows to the right (+x of the sensor frame), elevation
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from functools import cached_property
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +23,7 @@ import numpy as np
 from ..errors import RimrError
 from ..constants import BOLTZMANN_J_PER_K, REFERENCE_TEMPERATURE_K, SPEED_OF_LIGHT_M_PER_S
 from ..geometry import look_at
-from ..files import read_toml
+from ..presets import PresetKind, check_keys, deep_merge, is_file_reference, load
 
 
 class RigError(RimrError):
@@ -456,24 +453,20 @@ class Rig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "rig") -> "Rig":
         """Build a rig from `to_dict()` output or a TOML table; unknown keys are errors."""
-        sections = {f.name: f.type for f in fields(cls)}
         kwargs: dict[str, Any] = {}
         section_types = {"chirp": Chirp, "array": ArrayLayout, "sar": Sar, "antenna": AntennaPattern,
                          "receiver": Receiver, "camera": Camera, "views": Views, "cube": CubeSpec}
+        check_keys(data, [f.name for f in fields(cls)] + ["derived"], source, error=RigError)
         for key, value in data.items():
-            if key in ("derived", "base"):
+            if key == "derived":
                 continue
-            if key not in sections:
-                raise RigError(f"{source}: unknown rig section {key!r} (known: {', '.join(sections)})")
             if key == "name":
                 kwargs["name"] = str(value)
                 continue
             typ = section_types[key]
-            known = {f.name for f in fields(typ)}
-            unknown = set(value) - known
-            if unknown:
-                raise RigError(f"{source}: unknown key(s) {sorted(unknown)} in [{key}] "
-                               f"(known: {', '.join(sorted(known))})")
+            if not isinstance(value, dict):
+                raise RigError(f"{source}: [{key}] must be a table, got {value!r}")
+            check_keys(value, [f.name for f in fields(typ)], source, key, RigError)
             try:
                 kwargs[key] = typ(**{k: _tuplify(v) for k, v in value.items()})
             except RigError as exc:
@@ -496,59 +489,21 @@ def _tuplify(value: Any) -> Any:
     return value
 
 
-def _deep_merge(base: dict, override: dict) -> dict:
-    out = copy.deepcopy(base)
-    for key, value in override.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _deep_merge(out[key], value)
-        else:
-            out[key] = value
-    return out
+#: the rig presets shipped in simulator/radar/presets/
+RIG_PRESETS = PresetKind("rig", "rimr.simulator.radar", error=RigError)
 
 
 def rig_presets() -> list[str]:
     """Names of the rig presets shipped with the package."""
-    folder = resources.files("rimr.simulator.radar") / "presets"
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
-
-
-def _read_toml(text: str, source: str) -> dict:
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise RigError(f"{source}: not valid TOML ({exc})") from None
-
-
-def _resolve(name_or_path: str | Path, seen: tuple[str, ...] = ()) -> tuple[dict, str]:
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.is_file():
-        if not path.is_file():
-            raise RigError(f"{path}: rig file not found")
-        source = str(path)
-        data = read_toml(path, RigError)  # a non-UTF-8 file is one line too
-    else:
-        name = str(name_or_path)
-        if name not in rig_presets():
-            raise KeyError(f"unknown rig preset {name!r}; presets: {', '.join(rig_presets())} "
-                           "(or give a path to a .toml file)")
-        source = f"rig preset {name}"
-        data = _read_toml((resources.files("rimr.simulator.radar") / "presets" / f"{name}.toml")
-                          .read_text(), source)
-        data.setdefault("name", name)
-    base = data.get("base")
-    if base is not None:
-        if base in seen:
-            raise RigError(f"{source}: circular 'base' chain {' -> '.join(seen + (base,))}")
-        parent, _ = _resolve(base, seen + (str(name_or_path),))
-        parent.pop("name", None)
-        data = _deep_merge(parent, {k: v for k, v in data.items() if k != "base"})
-    return data, source
+    return RIG_PRESETS.names()
 
 
 def load_rig(name_or_path: str | Path, overrides: dict[str, Any] | None = None) -> Rig:
     """Load a preset by name (see `rig_presets()`) or a TOML file; a file may name a `base` preset
     and override only some keys. `overrides` is merged last, e.g. {"camera": {"width": 64}}."""
-    data, source = _resolve(name_or_path)
+    data, source = load(RIG_PRESETS, name_or_path, own_keys=("name",))
+    if not is_file_reference(name_or_path):
+        data.setdefault("name", str(name_or_path))
     if overrides:
-        data = _deep_merge(data, overrides)
+        data = deep_merge(data, overrides)
     return Rig.from_dict(data, source=source)

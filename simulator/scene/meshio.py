@@ -31,6 +31,7 @@ import trimesh
 
 from ..errors import RimrError
 from ..files import read_toml
+from ..presets import check_keys
 from .materials import get_material, material_names
 
 log = logging.getLogger(__name__)
@@ -121,10 +122,7 @@ def read_sidecar(folder: str | Path) -> dict[str, dict[str, Any]]:
     for name, entry in data.items():
         if not isinstance(entry, dict):
             raise RimrError(f"{path}: [{name}] must be a table")
-        unknown = set(entry) - _SIDECAR_KEYS
-        if unknown:
-            raise RimrError(f"{path}: [{name}] unknown key(s) {sorted(unknown)} (known: "
-                            f"{', '.join(sorted(_SIDECAR_KEYS))})")
+        check_keys(entry, _SIDECAR_KEYS, str(path), name)
         if "file" not in entry:
             raise RimrError(f"{path}: [{name}] has no 'file'")
         if "materials" in entry and not isinstance(entry["materials"], dict):

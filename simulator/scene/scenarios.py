@@ -3,10 +3,10 @@
     config = load_scenario("cars")                       # or a TOML file, see below
     scene, object_pose = build_scene(config, asset, seed, rig, orientation=k)
 
-Presets: `cars` (road surface, car at the rig centre, yaw in 5 degree steps with +-5 degree jitter),
-`lbox-lab` (floor, four walls, the L-box and a moving distractor: a small robot with a tall flag at a
-random place per sample), `free-space` (nothing but the object). A TOML file may name a `base`
-preset and override any field:
+Presets (simulator/scene/presets/*.toml): `cars` (road surface, car at the rig centre, yaw in 5 degree
+steps with +-5 degree jitter), `lbox-lab` (floor, four walls, the L-box and a moving distractor: a
+small robot with a tall flag at a random place per sample), `free-space` (nothing but the object).
+A TOML file may name a `base` preset (simulator/presets.py) and override any field:
 
     base = "cars"
     ground_material = "concrete"
@@ -25,8 +25,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import RimrError
-from ..files import read_toml
+from ..presets import PresetKind, check_keys, deep_merge, is_file_reference, load
 from ..geometry import yaw_pose
+from .lbox import FLAG_ROBOT_MATERIALS, make_flag_robot
 from .materials import get_material
 from .meshio import MeshAsset, Part, assign_material, from_trimesh
 from ..radar.rig import Rig
@@ -34,12 +35,6 @@ from .scene import Scene, SceneObject, make_ground, make_wall
 
 #: object ids: the target is 0, clutter from 1, walls from 100, the ground 1000
 TARGET_ID, CLUTTER_ID0, WALL_ID0, GROUND_ID = 0, 1, 100, 1000
-
-#: name prefixes of car parts that are not painted metal (matched on node, geometry and glTF
-#: material names; a material the mesh's own sidecar assigns is kept)
-CAR_PART_MATERIALS = {"window": "glass", "glass": "glass", "windshield": "glass", "black": "rubber",
-                      "tire": "rubber", "tyre": "rubber", "wheel": "rubber", "rubber": "rubber"}
-
 
 @dataclass(frozen=True)
 class ScenarioConfig:
@@ -88,47 +83,25 @@ class ScenarioConfig:
         return dataclasses.asdict(self)
 
 
-_PRESETS: dict[str, ScenarioConfig] = {
-    "cars": ScenarioConfig("cars", part_materials=dict(CAR_PART_MATERIALS)),
-    "lbox-lab": ScenarioConfig("lbox-lab", ground_material="concrete", ground_size_m=(14.0, 14.0),
-                               object_material="cardboard", yaw_jitter_deg=5.0, room_size_m=(14.0, 14.0),
-                               distractor=True),
-    "free-space": ScenarioConfig("free-space", ground=False, part_materials=dict(CAR_PART_MATERIALS)),
-}
+#: the scenario presets shipped in simulator/scene/presets/ (the name of each is its file name)
+SCENARIO_PRESETS = PresetKind("scenario", "rimr.simulator.scene")
 
 
 def scenario_names() -> list[str]:
-    return sorted(_PRESETS)
-
-
-def get_scenario(name: str) -> ScenarioConfig:
-    """A preset; KeyError listing the presets otherwise."""
-    try:
-        return _PRESETS[name]
-    except KeyError:
-        raise KeyError(f"unknown scenario {name!r}; scenarios: {', '.join(scenario_names())} "
-                       "(or a .toml file)") from None
+    return SCENARIO_PRESETS.names()
 
 
 def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = None) -> ScenarioConfig:
-    """A preset by name or a TOML file (optionally `base = "<preset>"`), then `overrides`."""
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.is_file():
-        if not path.is_file():
-            raise RimrError(f"{path}: scenario file not found")
-        data = read_toml(path)
-        base = get_scenario(str(data.pop("base", "cars")))
-        data.setdefault("name", path.stem)
-        source = str(path)
-    else:
-        base, data, source = get_scenario(str(name_or_path)), {}, f"scenario {name_or_path}"
-    data.update(overrides or {})
-    known = {f.name for f in dataclasses.fields(ScenarioConfig)}
-    unknown = set(data) - known
-    if unknown:
-        raise RimrError(f"{source}: unknown key(s) {sorted(unknown)} (known: {', '.join(sorted(known))})")
+    """A preset by name or a TOML file (optionally `base = "<preset or file>"`), then `overrides`.
+
+    A file without a base starts from the `ScenarioConfig` defaults; its name defaults to the file
+    name without `.toml`."""
+    data, source = load(SCENARIO_PRESETS, name_or_path, own_keys=("name",))
+    data.setdefault("name", Path(name_or_path).stem if is_file_reference(name_or_path) else str(name_or_path))
+    data = deep_merge(data, overrides or {})
+    check_keys(data, [f.name for f in dataclasses.fields(ScenarioConfig)], source)
     try:
-        return dataclasses.replace(base, **data)
+        return ScenarioConfig(**data)
     except TypeError as exc:
         raise RimrError(f"{source}: {exc}") from None
 
@@ -150,10 +123,6 @@ def _object_parts(config: ScenarioConfig, asset: MeshAsset) -> tuple[Part, ...]:
 
 
 def _flag_robot(config: ScenarioConfig, rng: np.random.Generator) -> MeshAsset:
-    try:
-        from .lbox import FLAG_ROBOT_MATERIALS, make_flag_robot
-    except ImportError as exc:
-        raise RimrError(f"scenario {config.name}: the flag robot asset is not available ({exc})") from None
     return from_trimesh(make_flag_robot(rng), name="flag-robot", category="generic",
                         material=config.distractor_material, materials=FLAG_ROBOT_MATERIALS)
 
