@@ -13,7 +13,6 @@ import os
 import platform
 import shlex
 import shutil
-import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,11 +23,12 @@ import click
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_json
 from rimr.simulator.presets import PresetKind, build_dataclass, load
+from rimr.simulator.provenance import (BACKEND_LIBRARIES, CONSTRAINTS_FILE, SHARD_LIBRARIES, TRAINING_LIBRARIES,
+                                       REPO_ROOT, code_revision, constraint_differences, library_versions)
 
 EXPERIMENTS = ("cars", "lbox")
 SCALES = ("smoke", "small", "paper")
 STATE_FILE = "steps.json"
-_REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass(frozen=True)
@@ -85,22 +85,10 @@ def load_plan(experiment: str, scale: str) -> ReproducePlan:
 
 
 def _resolve_meshes(value: str) -> Path:
-    for base in (Path.cwd(), _REPO_ROOT):
+    for base in (Path.cwd(), REPO_ROOT):
         if (base / value).exists():
             return (base / value).resolve()
-    raise RimrError(f"{value}: mesh folder not found (looked in {Path.cwd()} and {_REPO_ROOT}); pass --meshes")
-
-
-def _revision() -> str:
-    try:
-        rev = subprocess.run(["git", "-C", str(_REPO_ROOT), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(_REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return rev + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        from importlib.metadata import version
-        return f"rimr {version('rimr')} (no git checkout)"
+    raise RimrError(f"{value}: mesh folder not found (looked in {Path.cwd()} and {REPO_ROOT}); pass --meshes")
 
 
 def _machine() -> str:
@@ -151,10 +139,19 @@ class Steps:
         action(resume)
         seconds = time.perf_counter() - t0 + (done.get("seconds", 0.0) if resume and done else 0.0)
         self.state[name] = {"hash": digest, "finished": True, "seconds": seconds, "args": args,
-                            "revision": _revision()}
+                            "revision": code_revision(mark_changes=True)}
         self._save()
         self.this_run[name] = {"seconds": seconds, "skipped": False, "revision": self.state[name]["revision"]}
         return digest
+
+
+def _pinning(libraries: dict[str, str]) -> str:
+    """How the installed libraries compare with constraints.txt, in words (for the log and report)."""
+    if not CONSTRAINTS_FILE.is_file():
+        return f"not checked ({CONSTRAINTS_FILE.name} is not beside the code: not a checkout)"
+    differ = constraint_differences(libraries)
+    return f"differ from {CONSTRAINTS_FILE.name}: " + ", ".join(differ) if differ else \
+        f"as pinned in {CONSTRAINTS_FILE.name}"
 
 
 def _invoke(group: click.Group, args: list[str]) -> None:
@@ -179,6 +176,9 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
     from .sim import cli as sim_cli
 
     plan = load_plan(experiment, scale)
+    libraries = library_versions(TRAINING_LIBRARIES + SHARD_LIBRARIES + BACKEND_LIBRARIES["embree"])
+    pinning = _pinning(libraries)
+    click.echo(f"rimr reproduce: library versions {pinning}", err=True)
     unknown = sorted(set(plan.variants) - set(VARIANTS))
     if unknown:
         raise RimrError(f"reproduction plan {experiment}-{scale}: variants {unknown} unknown; known: "
@@ -264,8 +264,9 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
 
     figures = {"Stage 1: radar input | Stage-1 output | ground truth": [fig1] if fig1.exists() else [],
                f"Stage 2 ({best}): input | output | ground truth": sorted(clouds.glob("*.png"))}
-    report = write_report(out, experiment=experiment, scale=scale, command=command, revision=_revision(),
-                          steps=steps.this_run,
+    report = write_report(out, experiment=experiment, scale=scale, command=command,
+                          revision=code_revision(mark_changes=True), steps=steps.this_run,
+                          libraries=libraries, pinning=pinning,
                           eval1=load_json(out / "eval1" / "metrics.json"), eval2=eval2, figures=figures,
                           machine=_machine())
     click.echo(f"rimr reproduce: wrote {report}")

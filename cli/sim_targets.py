@@ -57,7 +57,7 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
     from rimr.dataset.processing import azimuth_sines, elevation_sines, radar_cube, range_axis_m
     from rimr.dataset.shards import write_manifest, write_shard
     from rimr.simulator.radar.dca1000 import write_capture
-    from rimr.simulator.provenance import code_revision, package_version
+    from rimr.simulator import provenance
     from rimr.simulator.radar.rig import load_rig
     from rimr.simulator.radar.signal import thermal_noise_power_w
     from rimr.simulator.radar.targets import PointTarget, check_in_range, received_power_w
@@ -73,8 +73,7 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
                           "elevation_deg": t.elevation_deg, "rcs_m2": t.rcs_m2} for t in targets]}
     config_hash = hashlib.sha256(json.dumps({"rig": rig.to_dict(), "scene": scene},
                                             sort_keys=True).encode()).hexdigest()
-    generator = {"package": "rimr", "version": package_version(), "revision": code_revision(),
-                 "config_hash": config_hash, "command": "rimr-sim targets"}
+    generator = provenance.generator(config_hash, command="rimr-sim targets")
     arrays = {
         "radar/if": x[None, None].astype(np.complex64),  # S V A N
         "radar/antennas": rig.virtual_positions_m.astype(np.float32),

@@ -35,6 +35,7 @@ import numpy as np
 from rimr.simulator.radar.dca1000 import read_capture, write_capture
 from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import look_at
+from rimr.simulator.provenance import generator
 from rimr.simulator.radar.rig import Rig, load_rig
 from rimr.simulator.files import atomic_folder, read_toml, sha256_file
 
@@ -174,8 +175,8 @@ def import_captures(folder: str | Path, out: str | Path, *, overwrite: bool = Fa
               "captures_toml_sha256": sha256_file(index_path)}
     config_hash = hashlib.sha256(json.dumps(source, sort_keys=True).encode()).hexdigest()[:16]
     attrs = {"rig": rig.to_json(), "scene": json.dumps({"scenario": "real-captures"}),
-             "generator": json.dumps({"tool": "rimr-sim import-captures", "config_hash": config_hash,
-                                      **source}, sort_keys=True)}
+             "generator": json.dumps(generator(config_hash, tool="rimr-sim import-captures", **source),
+                                     sort_keys=True)}
     with atomic_folder(out, replace=out.exists()) as tmp:  # a non-empty one was refused above
         digest = write_shard(tmp / "shard-00000.h5", arrays, attrs)
         write_manifest(tmp, [{"file": "shard-00000.h5", "num_samples": len(samples), "sha256": digest}],

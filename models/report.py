@@ -136,11 +136,15 @@ def stage1_figure(data: Path, pred: Path, path: Path, max_columns: int = 4, spli
 
 def write_report(out: Path, *, experiment: str, scale: str, command: str, revision: str, steps: dict,
                  eval1: dict, eval2: dict, figures: dict[str, list[Path]], machine: str,
+                 libraries: dict[str, str] | None = None, pinning: str = "",
                  voxel_m: str = "0.1", threshold_m: str = "0.05") -> Path:
-    """Write out/report.md from the evaluation results and figure paths."""
+    """Write out/report.md from the evaluation results and figure paths; `libraries` are the versions
+    the results depend on and `pinning` says how they compare with constraints.txt."""
     total = sum(s.get("seconds", 0.0) for s in steps.values())
+    versions = ", ".join(f"{k} {v}" for k, v in (libraries or {}).items()) or "not recorded"
     lines = [f"# rimr reproduction: {experiment}, scale {scale}", "",
              f"- command: `{command}`", f"- code revision: `{revision}`", f"- machine: {machine}",
+             f"- libraries: {versions}" + (f" ({pinning})" if pinning else ""),
              f"- total time: {total / 60:.1f} min", "",
              "## Table I: Stage 1 (radar cube -> depth image)", "",
              f"Test views: {eval1.get('count', 'n/a')}. Our rows: median (mean).", "",

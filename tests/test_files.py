@@ -58,3 +58,18 @@ def test_readers_name_the_file_and_digest(tmp_path):
     data = bytes(range(256)) * 5000
     (tmp_path / "blob").write_bytes(data)
     assert sha256_file(tmp_path / "blob") == hashlib.sha256(data).hexdigest()
+
+
+def test_constraints_compare_installed_versions_with_the_pins(tmp_path):
+    from rimr.simulator.provenance import CONSTRAINTS_FILE, constraint_differences, read_constraints
+    pins = tmp_path / "constraints.txt"
+    pins.write_text("# comment\nnumpy==2.0.0  # why\ntorch==2.13.0\nscipy>=1\n")
+    assert read_constraints(pins) == {"numpy": "2.0.0", "torch": "2.13.0"}
+    assert constraint_differences({"numpy": "2.0.1", "torch": "2.13.0+cpu", "h5py": "3"}, pins) == \
+        ["numpy 2.0.1 (pinned 2.0.0)"]
+    # the shipped file pins every library the pyproject names
+    import tomllib
+    project = tomllib.loads((CONSTRAINTS_FILE.parent / "pyproject.toml").read_text())["project"]
+    named = project["dependencies"] + [d for ds in project["optional-dependencies"].values() for d in ds]
+    names = {d.split(">")[0].split("=")[0].split("[")[0].strip().lower() for d in named} - {"rimr"}
+    assert names <= set(read_constraints())

@@ -23,6 +23,10 @@ def test_reproduce_smoke_end_to_end(smoke_run):
     out = smoke_run
     report = (out / "report.md").read_text()
     assert "## Table I" in report and "## Table II" in report
+    import torch
+    libs = re.search(r"^- libraries: (.*)$", report, re.M).group(1)
+    assert f"torch {torch.__version__}" in libs and f"numpy {np.__version__}" in libs and "embreex " in libs
+    assert libs.endswith("(as pinned in constraints.txt)") or "(differ from constraints.txt: " in libs
     # our rows and the paper's rows are in both tables
     # (4 training steps: the model's values may be n/a when it predicts no surface yet)
     row = re.search(r"^\| rimr 3DRIMR-Cars \|(.*)\|$", report, re.M)

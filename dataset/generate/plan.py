@@ -20,7 +20,7 @@ import h5py
 
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import sha256_file
-from rimr.simulator.provenance import code_revision, package_version
+from rimr.simulator.provenance import BACKEND_LIBRARIES, SHARD_LIBRARIES, code_revision, generator
 
 from ..shards import write_manifest
 from .config import GenerateConfig
@@ -136,5 +136,6 @@ def write_plan_manifest(plan: Plan) -> None:
 
 
 def generator_info(cfg: GenerateConfig) -> dict[str, Any]:
-    return {"package": "rimr", "version": package_version(), "revision": code_revision(),
-            "config_hash": cfg.config_hash}
+    """The shards' and manifest's `generator` record, with the versions of the libraries (the
+    backend's included) that the bytes depend on."""
+    return generator(cfg.config_hash, SHARD_LIBRARIES + BACKEND_LIBRARIES[cfg.backend])
