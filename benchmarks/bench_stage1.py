@@ -88,10 +88,9 @@ def run_one(preset: str, data: Path, steps: int, workers: int, maker: str) -> di
     import torch
     import torch.nn.functional as F
 
-    from rimr.cli.stage1 import data_info_of
     from rimr.dataset.stage1 import Stage1Dataset
-    from rimr.models.config import load_config
-    from rimr.models.stage1 import build_task
+    from rimr.models.stage1_task import Stage1Task, data_info
+    from rimr.models.stages import load_config
     from rimr.models.trainer import Trainer
 
     cfg = load_config(preset, ["train.device=cpu", f"train.num_workers={workers}", "train.image_every=0",
@@ -99,8 +98,8 @@ def run_one(preset: str, data: Path, steps: int, workers: int, maker: str) -> di
                                f"task.cube_maker={maker}"], stage="stage1")
     ds = Stage1Dataset(data, split="train", return_if=maker == "device")
     with tempfile.TemporaryDirectory() as run:
-        tr = Trainer(cfg, ds, run, functools.partial(build_task, rig=ds.rig),
-                     data_info=data_info_of(ds, data, "train"))
+        tr = Trainer(cfg, ds, run, functools.partial(Stage1Task, rig=ds.rig),
+                     data_info=data_info(ds))
         batches = iter(tr._loader(0, 0))
         first = next(batches)
         tr.train_step(first)  # warm-up: allocations, worker start

@@ -19,9 +19,11 @@ import time
 import torch
 
 from rimr.models.cloud_losses import chamfer_distance, soft_voxel_iou
-from rimr.models.config import load_config
-from rimr.models.stage2 import VARIANTS, get_variant
-from rimr.models.stage2_task import BoxCloudDataset, discriminator_terms, generator_terms, make_task
+from torch.utils.data import TensorDataset
+
+from rimr.models.stage2_networks import VARIANTS, get_variant
+from rimr.models.stage2_task import Stage2Task, discriminator_terms, generator_terms
+from rimr.models.stages import load_config
 from rimr.models.trainer import Trainer
 
 
@@ -39,9 +41,12 @@ def step_timings(config_name: str, variant: str, repeats: int, tmp: str) -> dict
     cfg = load_config(config_name, [f"task.variant={variant}", "train.device=cpu", "train.num_workers=0"],
                       stage="stage2")
     bsz = cfg.optim.batch_size
-    data = BoxCloudDataset(bsz, cfg.task.n_points, cfg.task.gt_points or 2048)
-    batch = {k: torch.stack([data[i][k] for i in range(bsz)]) for k in ("coarse", "gt")}
-    trainer = Trainer(cfg, data, tmp, make_task)
+    # random clouds of car size: the step's cost does not depend on what the points show
+    g = torch.Generator().manual_seed(0)
+    batch = {"coarse": 2.0 * torch.rand(bsz, cfg.task.n_points, 3, generator=g) - 1.0,
+             "gt": 2.0 * torch.rand(bsz, cfg.task.gt_points or 2048, 3, generator=g) - 1.0}
+    data = TensorDataset(batch["coarse"], batch["gt"])  # the trainer only counts its items here
+    trainer = Trainer(cfg, data, tmp, Stage2Task)
     out = {"trainer": timed(lambda: trainer.train_step(batch), repeats)}
     G, D = trainer.bare["G"], trainer.bare.get("D")
     opt = trainer.optimizers

@@ -3,7 +3,11 @@ from __future__ import annotations
 
 import click
 
+from . import stage1, stage2
 from .common import run_cli
+from .reconstruct import reconstruct_command
+from .reproduce import reproduce_command
+from .stages import evaluate_command, predict_command, train_command
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -27,25 +31,11 @@ def evaluate() -> None:
     """Score a trained stage on a dataset."""
 
 
-from .stage2 import evaluate_command as stage2_evaluate, predict_command as stage2_predict  # noqa: E402
-from .stage2 import train_command as stage2_train  # noqa: E402
-
-from .stage1 import evaluate_command as stage1_evaluate, predict_command as stage1_predict  # noqa: E402
-from .stage1 import train_command as stage1_train  # noqa: E402
-
-train.add_command(stage1_train)
-predict.add_command(stage1_predict)
-evaluate.add_command(stage1_evaluate)
-train.add_command(stage2_train)
-predict.add_command(stage2_predict)
-evaluate.add_command(stage2_evaluate)
-
-from .reproduce import reproduce_command  # noqa: E402
-
+for _commands in (stage1.COMMANDS, stage2.COMMANDS):
+    train.add_command(train_command(_commands))
+    predict.add_command(predict_command(_commands))
+    evaluate.add_command(evaluate_command(_commands))
 cli.add_command(reproduce_command)
-
-from .reconstruct import reconstruct_command  # noqa: E402
-
 cli.add_command(reconstruct_command)
 
 

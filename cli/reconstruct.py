@@ -13,56 +13,45 @@ from pathlib import Path
 import click
 import numpy as np
 
+import torch
+
+from rimr.dataset.captures import CAPTURES_FILE, import_captures
+from rimr.dataset.processing import radar_cube
+from rimr.dataset.shards import open_dataset
+from rimr.dataset.stage1 import normalize_cube
+from rimr.dataset.stage2 import coarse_points, item_rng, resample
+from rimr.models.device import DEVICES, choose_device
+from rimr.models.pointcloud_io import write_ply
+from rimr.models.stage1_task import resize_depth
+from rimr.models.stages import get_stage, load_checkpoint
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file
-
-from .training import choose_device
 
 
 def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample: int, device: str = "auto",
                        seed: int = 0) -> dict[str, np.ndarray]:
-    """{"points" [m, 3], "coarse" [n, 3], "depth" [V, H, W]} in the world frame (metres) for one sample."""
-    import torch
+    """{"points" [m, 3], "coarse" [n, 3], "depth" [V, H, W]} in the world frame (metres) for one sample.
 
-    from rimr.dataset.processing import radar_cube
-    from rimr.dataset.shards import open_dataset
-    from rimr.dataset.stage1 import normalize_cube
-    from rimr.dataset.stage2 import coarse_points, item_rng, resample
-    from rimr.models.stage1 import load_generator, resize_depth
-    from rimr.models.stage2_task import generator_from_checkpoint, predict_clouds
-    from rimr.models.trainer import load_checkpoint
-
+    The Stage-1 checkpoint is checked against the data's rig (every field its cubes depend on)."""
     dev = choose_device(device)
     ds = open_dataset(data)
     if not 0 <= sample < len(ds):
         raise RimrError(f"{data}: sample {sample} out of range (0..{len(ds) - 1})")
     rig = ds.rig
-    ck1 = load_checkpoint(stage1_ckpt)
-    if ck1.get("stage") != "stage1":
-        raise RimrError(f"{stage1_ckpt}: is a {ck1.get('stage')!r} checkpoint, not stage1")
-    trained_shape = ck1.get("data_info", {}).get("cube_shape")
-    here = [rig.cube.azimuth_bins, rig.cube.elevation_bins, rig.cube.range_bins]
-    if trained_shape is not None and list(trained_shape) != here:
-        raise RimrError(f"{data}: cubes are {here}, {stage1_ckpt} was trained on {trained_shape}")
-    task, G1 = load_generator(ck1)
-    G1 = G1.to(dev).eval()
-    ck2 = load_checkpoint(stage2_ckpt)
-    try:
-        G2, cfg2 = generator_from_checkpoint(ck2, dev)
-    except RimrError as exc:
-        raise RimrError(f"{stage2_ckpt}: {exc}") from None
+    stage1, stage2 = get_stage("stage1"), get_stage("stage2")
+    task, G1 = stage1.load_generator(load_checkpoint(stage1_ckpt, stage="stage1", rig=rig), dev, str(stage1_ckpt))
+    task2, G2 = stage2.load_generator(load_checkpoint(stage2_ckpt, stage="stage2", rig=rig), dev, str(stage2_ckpt))
 
     rec = ds.read(sample, ["radar/if", "pose/sensor_to_world"])
     cubes = np.stack([normalize_cube(np.asarray(radar_cube(x, rig), np.float32)) for x in rec["radar/if"]])
-    with torch.no_grad():
-        depth = task.predict(G1, torch.from_numpy(cubes).to(dev))
-        depth = resize_depth(depth, (rig.camera.height, rig.camera.width)).cpu().numpy()  # V H W
+    depth = task.predict(G1, torch.from_numpy(cubes).to(dev))
+    depth = resize_depth(depth, (rig.camera.height, rig.camera.width)).cpu().numpy()  # V H W
     union = coarse_points(depth, rig.camera.intrinsics, np.asarray(rec["pose/sensor_to_world"], float))
     if len(union) == 0:
         raise RimrError(f"{data}: sample {sample}: Stage 1 found no surface in any view")
     center = union.mean(axis=0)
-    coarse = resample(union - center, cfg2.task.n_points, "fps", item_rng(seed, sample))
-    points = predict_clouds(G2, torch.from_numpy(coarse)[None].to(dev))[0].cpu().numpy()
+    coarse = resample(union - center, task2.cfg.n_points, "fps", item_rng(seed, sample))
+    points = task2.predict(G2, torch.from_numpy(coarse)[None].to(dev))[0].cpu().numpy()
     return {"points": points + center, "coarse": coarse + center, "depth": depth, "center": center}
 
 
@@ -74,12 +63,9 @@ def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample:
 @click.option("--sample", type=int, default=0, show_default=True, help="Sample index in the input.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PLY file to write.")
 @click.option("--preview", type=click.Path(path_type=Path), default=None, help="PNG of depth views and clouds.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
 def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, preview, device) -> None:
     """Reconstruct a dense point cloud from four radar captures with trained Stage-1 and Stage-2 models."""
-    from rimr.dataset.captures import CAPTURES_FILE, import_captures
-    from rimr.models.pointcloud_io import write_ply
-
     for p in (stage1_ckpt, stage2_ckpt):
         if not p.is_file():
             raise RimrError(f"{p}: checkpoint not found")

@@ -20,11 +20,16 @@ from typing import Any, Callable
 
 import click
 
+from rimr.models.report import load_json, stage1_figure, write_report
+from rimr.models.stage2_networks import VARIANTS
+from rimr.models.stages import load_config
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_json
 from rimr.simulator.presets import PresetKind, build_dataclass, load
-from rimr.simulator.provenance import (BACKEND_LIBRARIES, CONSTRAINTS_FILE, SHARD_LIBRARIES, TRAINING_LIBRARIES,
-                                       REPO_ROOT, code_revision, constraint_differences, library_versions)
+from rimr.simulator.provenance import (BACKEND_LIBRARIES, CONSTRAINTS_FILE, REPO_ROOT, SHARD_LIBRARIES,
+                                       TRAINING_LIBRARIES, code_revision, constraint_differences, library_versions)
+
+from .sim import cli as sim_cli
 
 EXPERIMENTS = ("cars", "lbox")
 SCALES = ("smoke", "small", "paper")
@@ -158,6 +163,12 @@ def _invoke(group: click.Group, args: list[str]) -> None:
     group.main(args=args, prog_name=group.name or "rimr", standalone_mode=False)
 
 
+def _rimr(args: list[str]) -> None:
+    """Run `rimr ARGS` (the group this command runs in) with --overwrite: the ledger decided that the
+    step runs, so whatever a lost ledger left in its folder goes."""
+    _invoke(click.get_current_context().find_root().command, args + ["--overwrite"])
+
+
 @click.command("reproduce")
 @click.argument("experiment", type=click.Choice(EXPERIMENTS))
 @click.option("--scale", type=click.Choice(SCALES), default="smoke", show_default=True,
@@ -169,11 +180,6 @@ def _invoke(group: click.Group, args: list[str]) -> None:
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> None:
     """Generate the dataset, train Stage 1, predict depth, train the Stage-2 variants, evaluate, report."""
-    from rimr.models.report import load_json, stage1_figure, write_report
-    from rimr.models.stage2 import VARIANTS
-
-    from .main import cli as rimr_cli
-    from .sim import cli as sim_cli
 
     plan = load_plan(experiment, scale)
     libraries = library_versions(TRAINING_LIBRARIES + SHARD_LIBRARIES + BACKEND_LIBRARIES["embree"])
@@ -217,13 +223,13 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
 
     def trainer(args: list[str], run: Path) -> Callable[[bool], None]:
         def action(resume: bool) -> None:
-            resumable = resume and (run / "checkpoint.pt").is_file()
-            _invoke(rimr_cli, args + (["--resume"] if resumable else []))
+            # --resume continues the checkpoint, or starts afresh when the step died before one
+            root = click.get_current_context().find_root().command
+            _invoke(root, args + (["--resume"] if resume else ["--overwrite"]))
         return action
 
     def resolved(stage: str) -> dict:
         """The training config the preset name and overrides stand for (so an edited preset retrains)."""
-        from rimr.models.config import load_config
         return load_config(plan.stage(stage).config, overrides(stage), stage=stage).to_dict()
 
     t1 = train_args("stage1", data, stage1, [])
@@ -234,12 +240,12 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
         stage1_opts = ["--flying-pixel-jump-m", str(plan.stage1.flying_pixel_jump_m)]
     p1 = ["predict", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--out", str(pred1),
           "--device", device, *stage1_opts]
-    steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _invoke(rimr_cli, p1))
+    steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _rimr(p1))
     e1 = ["evaluate", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--split", "test",
           "--out", str(out / "eval1"), "--device", device, *stage1_opts]
     if plan.eval_max_views:
         e1 += ["--max-items", str(plan.eval_max_views)]
-    steps.run("evaluate-stage1", e1, ["train-stage1"], [out / "eval1" / "metrics.json"], lambda r: _invoke(rimr_cli, e1))
+    steps.run("evaluate-stage1", e1, ["train-stage1"], [out / "eval1" / "metrics.json"], lambda r: _rimr(e1))
 
     runs = []
     for variant in plan.variants:
@@ -251,14 +257,14 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
     e2 = ["evaluate", "stage2", *sum((["--checkpoint", str(r / "checkpoint.pt")] for r in runs), []),
           "--data", str(pred1), "--split", "test", "--out", str(out / "eval2"), "--device", device]
     steps.run("evaluate-stage2", e2, [f"train-stage2-{v}" for v in plan.variants] + ["predict-stage1"],
-              [out / "eval2" / "metrics.json"], lambda r: _invoke(rimr_cli, e2))
+              [out / "eval2" / "metrics.json"], lambda r: _rimr(e2))
 
     eval2 = load_json(out / "eval2" / "metrics.json")
     best = min(plan.variants, key=lambda v: eval2.get(v, {}).get("chamfer_m", {}).get("mean", float("inf")))
     clouds = out / "clouds"
     p2 = ["predict", "stage2", "--checkpoint", str(out / f"stage2-{best}" / "checkpoint.pt"), "--data", str(pred1),
           "--split", "test", "--out", str(clouds), "--with-input", "--figures", "2", "--device", device]
-    steps.run("predict-stage2", p2, ["evaluate-stage2"], [clouds], lambda r: _invoke(rimr_cli, p2))
+    steps.run("predict-stage2", p2, ["evaluate-stage2"], [clouds], lambda r: _rimr(p2))
     fig1 = out / "figures" / "stage1.png"
     steps.run("figures", [str(fig1)], ["predict-stage1"], [fig1], lambda r: stage1_figure(data, pred1, fig1))
 

@@ -298,6 +298,10 @@ class ShardDataset:
     def shard_files(self) -> list[Path]:
         return [self.root / s.file for s in self._shards]
 
+    def shard_samples(self, shard: int) -> int:
+        """How many samples shard number `shard` (in this dataset's order) holds."""
+        return self._shards[shard].num_samples
+
     @property
     def rig(self):
         """The rig of the data (`Rig.from_json` of the shard attribute)."""

@@ -3,7 +3,7 @@
 The cube is made from the canonical IF samples on the fly with `dataset.processing` (numpy, in the
 loader workers), read from the float16 cache (`radar/cube`, written with `--cache-cubes`), or left
 to the trainer: with `return_if=True` the item carries the IF samples and the Stage-1 task builds a
-batch of cubes on its device (`models.stage1.Stage1Task.cube_of_batch`: `processing_torch.radar_cube`,
+batch of cubes on its device (`models.stage1_task.Stage1Task.cube_of_batch`: `processing_torch.radar_cube`,
 then `normalize_cube` below, in torch; task.cube_maker = "device").
 """
 from __future__ import annotations

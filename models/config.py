@@ -10,7 +10,8 @@ A config file names its stage and has three tables:
 Presets ship in `models/presets/` and are loaded by name (`stage1-paper`, `stage1-cpu`; the short
 forms `paper` / `cpu` are tried with the stage prefix first). `--set optim.lr=1e-4` style overrides are
 parsed as TOML values (`[32, 32]`, `true`, `1e-4`, `"vgg19"`; a bare word is a string) and checked
-against the field's type. A stage registers its task dataclass with `register_task_config`.
+against the field's type. Which dataclass a stage's `[task]` table is, the stage registry says
+(models/stages.py, whose `load_config` is the loader to use).
 """
 from __future__ import annotations
 
@@ -79,31 +80,6 @@ class TrainConfig:
         _check_positive("train", log_every=self.log_every, checkpoint_every=self.checkpoint_every)
 
 
-_TASK_CONFIGS: dict[str, type] = {}
-
-
-def register_task_config(stage: str, cls: type) -> None:
-    """Make `stage = "<stage>"` in a config file build its `[task]` table with dataclass `cls`."""
-    _TASK_CONFIGS[stage] = cls
-
-
-def task_config_class(stage: str) -> type:
-    if stage not in _TASK_CONFIGS:
-        _import_stage(stage)
-    if stage not in _TASK_CONFIGS:
-        raise ConfigError(f"unknown stage {stage!r}; known: {', '.join(sorted(_TASK_CONFIGS)) or 'none'}")
-    return _TASK_CONFIGS[stage]
-
-
-def _import_stage(stage: str) -> None:
-    # A stage's module registers its task config on import; import it lazily by name.
-    import importlib
-    try:
-        importlib.import_module(f"rimr.models.{stage}")
-    except ModuleNotFoundError:
-        pass
-
-
 @dataclass(frozen=True)
 class Config:
     """A whole training configuration."""
@@ -119,13 +95,12 @@ class Config:
                 "optim": dataclasses.asdict(self.optim), "train": dataclasses.asdict(self.train)}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = "config") -> "Config":
-        if not isinstance(data, dict) or "stage" not in data:
-            raise ConfigError(f"{source}: missing 'stage = \"...\"'")
+    def from_dict(cls, data: dict[str, Any], task_class: type, source: str = "config") -> "Config":
+        """The config of `data` (the tables of a file, or `to_dict()` output) whose `[task]` table is a
+        `task_class` (the stage registry, models/stages.py, knows which class each stage has)."""
+        stage = stage_of(data, source)
         check_keys(data, ("stage", "task", "optim", "train"), source, error=ConfigError)
-        stage = data["stage"]
-        task_cls = task_config_class(stage)
-        return cls(stage=stage, task=build_dataclass(task_cls, data.get("task", {}), source, "task", ConfigError),
+        return cls(stage=stage, task=build_dataclass(task_class, data.get("task", {}), source, "task", ConfigError),
                    optim=build_dataclass(OptimConfig, data.get("optim", {}), source, "optim", ConfigError),
                    train=build_dataclass(TrainConfig, data.get("train", {}), source, "train", ConfigError),
                    source=source)
@@ -135,7 +110,14 @@ class Config:
         data = self.to_dict()
         for key, value in overrides.items():
             _set_dotted(data, key, value, self.source)
-        return Config.from_dict(data, self.source)
+        return Config.from_dict(data, type(self.task), self.source)
+
+
+def stage_of(data: Any, source: str) -> str:
+    """The `stage = "..."` of a config's tables (a one-line ConfigError if it has none)."""
+    if not isinstance(data, dict) or not isinstance(data.get("stage"), str):
+        raise ConfigError(f"{source}: missing 'stage = \"...\"'")
+    return data["stage"]
 
 
 def _check_positive(owner: str, **values: float) -> None:
@@ -173,17 +155,20 @@ def preset_names() -> list[str]:
     return TRAINING_PRESETS.names()
 
 
-def load_config(name_or_path: str | Path, overrides: dict[str, Any] | list[str] | None = None,
-                stage: str | None = None) -> Config:
-    """Load a preset name or a TOML file (which may say `base = "<preset or file>"`), then apply
-    overrides. With `stage`, a preset name is tried with the stage prefix first (`cpu` ->
-    `stage1-cpu`), also for the bases of a file."""
+def load_config_data(name_or_path: str | Path, stage: str | None = None) -> tuple[dict[str, Any], str]:
+    """The merged tables of a training preset or file (base chain resolved) and their source. With
+    `stage`, a preset name is tried with the stage prefix first (`cpu` -> `stage1-cpu`), also for the
+    bases of a file, and a config for another stage is refused."""
     data, source = load(TRAINING_PRESETS, name_or_path,
                         aliases=lambda name: ([f"{stage}-{name}"] if stage else []) + [name])
     if stage is not None and data.get("stage") != stage:
         raise ConfigError(f"{source}: is for stage {data.get('stage')!r}, not {stage!r}")
-    cfg = Config.from_dict(data, source)
-    if overrides:
-        items = overrides.items() if isinstance(overrides, dict) else (parse_override(o) for o in overrides)
-        cfg = cfg.replace(dict(items))
-    return cfg
+    return data, source
+
+
+def apply_overrides(config: Config, overrides: dict[str, Any] | list[str] | None) -> Config:
+    """`config` with `--set` style overrides (a dict of dotted keys, or "key=value" strings)."""
+    if not overrides:
+        return config
+    items = overrides.items() if isinstance(overrides, dict) else (parse_override(o) for o in overrides)
+    return config.replace(dict(items))

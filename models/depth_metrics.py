@@ -15,7 +15,7 @@ Convention (printed beside the tables by `rimr evaluate stage1`):
   % surface missed: share of true foreground pixels that the prediction does not match. A pixel
   matches when both images have a surface there and their depths differ by at most
   `depth_tolerance_m` (default 0.2 m, 5 range bins of the default rig).
-- Per view; `summarise` gives medians and means over views. A view whose truth has no foreground is
+- Per view; `summarize` gives medians and means over views. A view whose truth has no foreground is
   skipped; a view with an empty prediction counts 100 % missed, 0 % fictitious and leaves the
   geometric errors undefined (NaN, left out of medians / means; the number of such views is reported).
 """
@@ -141,7 +141,7 @@ def view_metrics(pred_depth: np.ndarray, true_depth: np.ndarray, intrinsics: np.
     return out
 
 
-def summarise(rows: list[dict[str, float]]) -> dict[str, object]:
+def summarize(rows: list[dict[str, float]]) -> dict[str, object]:
     """Medians and means over views: {metric: {"median", "mean"}, "count", "empty_predictions"}."""
     out: dict[str, object] = {}
     for key in METRICS:

@@ -1,4 +1,4 @@
-"""The Stage-2 task for the generic GAN trainer (`models/trainer.py`), and inference helpers.
+"""The Stage-2 task for the generic GAN trainer (`models/trainer.py`): losses, prediction, snapshots.
 
 Losses (paper section III-C; `Stage2Config` holds the weights):
   D = 1/2 [(D(P_r, P_true) - 1)^2 + D(P_r, G(P_r))^2]                         (LSGAN)
@@ -6,23 +6,24 @@ Losses (paper section III-C; `Stage2Config` holds the weights):
 A variant without a discriminator drops the GAN terms, one without IoU drops the IoU term; the folding
 variant adds w_cd * coarse_chamfer_weight * CD(coarse, P_true) for its coarse cloud (as PCN does).
 Losses are computed in float32 even under autocast: nearest neighbours and voxel masses need it.
-
-`BoxCloudDataset` is a synthetic stand-in with the Stage-2 item layout (noisy partial box surfaces ->
-full box surfaces) for tests, benchmarks and smoke runs without generated data.
 """
 from __future__ import annotations
 
-import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import Dataset
 
+from rimr.dataset.stage2 import Stage2Dataset
+from rimr.simulator.radar.rig import Rig
+
+from .cloud_figures import render_cloud_rows
 from .cloud_losses import chamfer_distance, lsgan_loss, soft_voxel_iou
 from .config import Config
-from .stage2 import Stage2Config, Variant, build_networks, get_variant
+from .stage2_networks import GeneratorP2P, Stage2Config, Variant, build_networks, get_variant
+from .task import GanTask
 
 
 def generator_terms(out: dict[str, torch.Tensor], coarse: torch.Tensor, gt: torch.Tensor, cfg: Stage2Config,
@@ -51,10 +52,15 @@ def discriminator_terms(D: nn.Module, coarse: torch.Tensor, gt: torch.Tensor, fa
             "D_fake": 0.5 * lsgan_loss(D(coarse, fake.detach()).float(), real=False)}
 
 
-class Stage2Task:
-    """Trainer task: coarse union of back-projected views -> dense cloud (see the module docstring)."""
+class Stage2Task(GanTask):
+    """Trainer task: coarse union of back-projected views -> dense cloud (see the module docstring).
 
-    def __init__(self, config: Config, data_info: dict[str, Any] | None = None):
+    The clouds live in the world frame shifted by each item's centre, so the rig plays no part; `rig`
+    and `losses` are accepted for the common task signature."""
+
+    def __init__(self, config: Config, data_info: dict[str, Any] | None = None, rig: Rig | None = None,
+                 losses: bool = True):
+        self.config = config
         self.cfg: Stage2Config = config.task
         self.variant = get_variant(self.cfg.variant)
         self.data_info = dict(data_info or {})
@@ -62,6 +68,9 @@ class Stage2Task:
     def build_networks(self) -> dict[str, nn.Module]:
         G, D = build_networks(self.variant, self.cfg)
         return {"G": G} if D is None else {"G": G, "D": D}
+
+    def build_generator(self) -> GeneratorP2P:
+        return GeneratorP2P(self.cfg, self.variant.decoder)
 
     def set_input(self, batch: dict[str, Any], device: torch.device) -> None:
         self.coarse = batch["coarse"].to(device, torch.float32, non_blocking=True)  # B n 3
@@ -76,8 +85,12 @@ class Stage2Task:
     def g_losses(self, D: nn.Module | None) -> dict[str, torch.Tensor]:
         return generator_terms(self.out, self.coarse, self.gt, self.cfg, self.variant, D)
 
+    @torch.no_grad()
+    def predict(self, G: nn.Module, coarse: torch.Tensor) -> torch.Tensor:
+        """Dense clouds [B, m, 3] for coarse clouds [B, n, 3] (G in eval mode, float32)."""
+        return G(coarse.float())["points"].float()
+
     def snapshot(self) -> np.ndarray | None:
-        from .cloud_figures import render_cloud_rows
         k = min(self.cfg.snapshot_samples, self.coarse.shape[0])
         rows = [{"input": self.coarse[i].detach().cpu().numpy(),
                  "output": self.out["points"][i].detach().float().cpu().numpy(),
@@ -85,66 +98,18 @@ class Stage2Task:
         return render_cloud_rows(rows)
 
 
-def make_task(config: Config, data_info: dict[str, Any]) -> Stage2Task:
-    """The `task_factory` handed to `Trainer`."""
-    return Stage2Task(config, data_info)
+def open_data(root: str | Path, split: str | None, config: Config, training: bool,
+              sampling: str = "fps") -> Stage2Dataset:
+    """The Stage-2 items of a dataset or Stage-1 prediction folder. Training draws the GT subset and
+    the augmentation from train.seed; inference uses every GT point, seed 0 and no augmentation."""
+    t = config.task
+    if training:
+        return Stage2Dataset(root, split=split, n_points=t.n_points, sampling=sampling, seed=config.train.seed,
+                             gt_points=t.gt_points or None, center=t.center, augment=t.augment)
+    return Stage2Dataset(root, split=split, n_points=t.n_points, sampling="fps", seed=0, gt_points=None,
+                         center=t.center)
 
 
-def generator_from_checkpoint(ckpt: dict[str, Any], device: torch.device | str = "cpu") -> tuple[nn.Module, Config]:
-    """Rebuild G_p2p (eval mode) and the config from a loaded trainer checkpoint (`trainer.load_checkpoint`)."""
-    from rimr.simulator.errors import RimrError
-    if ckpt.get("stage") != "stage2":
-        raise RimrError(f"checkpoint is for stage {ckpt.get('stage')!r}, not 'stage2'")
-    config = Config.from_dict(ckpt["config"], "checkpoint")
-    G, _ = build_networks(get_variant(config.task.variant), config.task)
-    G.load_state_dict(ckpt["models"]["G"])
-    return G.to(device).eval(), config
-
-
-@torch.no_grad()
-def predict_clouds(G: nn.Module, coarse: torch.Tensor) -> torch.Tensor:
-    """Dense clouds [B, m, 3] for coarse clouds [B, n, 3] (G in eval mode, float32)."""
-    return G(coarse.float())["points"].float()
-
-
-# ----------------------------------------------------------------------------------- synthetic data
-def _box_surface(rng: np.random.Generator, dims: np.ndarray, count: int, faces: np.ndarray | None = None) -> np.ndarray:
-    """`count` points uniform on the surface of an axis-aligned box of size dims [3] centred at 0 (area-weighted)."""
-    areas = np.array([dims[1] * dims[2], dims[1] * dims[2], dims[0] * dims[2], dims[0] * dims[2],
-                      dims[0] * dims[1], dims[0] * dims[1]])
-    if faces is not None:
-        areas = areas * faces
-    face = rng.choice(6, size=count, p=areas / areas.sum())
-    p = (rng.random((count, 3)) - 0.5) * dims
-    axis, sign = face // 2, np.where(face % 2 == 0, -0.5, 0.5)
-    p[np.arange(count), axis] = sign * dims[axis]
-    return p
-
-
-class BoxCloudDataset(Dataset):
-    """Synthetic Stage-2 items: coarse = noisy points on 3 random faces of a yawed box plus outliers;
-    gt = the whole surface. Item dict as `dataset/stage2.py`; deterministic per (seed, index)."""
-
-    def __init__(self, count: int, n_points: int = 1024, gt_points: int = 1024, seed: int = 0,
-                 noise_m: float = 0.03, outlier_share: float = 0.05):
-        self.count, self.n, self.p, self.seed = count, n_points, gt_points, seed
-        self.noise_m, self.outlier_share = noise_m, outlier_share
-
-    def __len__(self) -> int:
-        return self.count
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        rng = np.random.default_rng([self.seed, index])
-        dims = rng.uniform([3.5, 1.5, 1.2], [5.0, 2.0, 1.8])  # car-sized, metres
-        yaw = rng.uniform(-math.pi, math.pi)
-        c, s = math.cos(yaw), math.sin(yaw)
-        rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-        gt = _box_surface(rng, dims, self.p) @ rot.T
-        faces = np.zeros(6)
-        faces[rng.choice(6, size=3, replace=False)] = 1
-        n_out = int(round(self.outlier_share * self.n))
-        coarse = _box_surface(rng, dims, self.n - n_out, faces) + rng.normal(0, self.noise_m, (self.n - n_out, 3))
-        coarse = np.concatenate([coarse, rng.uniform(-0.6, 0.6, (n_out, 3)) * dims]) @ rot.T
-        return {"coarse": torch.from_numpy(coarse.astype(np.float32)), "gt": torch.from_numpy(gt.astype(np.float32)),
-                "center": torch.zeros(3), "box": torch.tensor([0, 0, 0, *dims, yaw], dtype=torch.float32),
-                "index": index}
+def data_info(ds: Stage2Dataset) -> dict[str, Any]:
+    """What the checkpoint records about the training data (the networks' sizes come from the config)."""
+    return {"sampling": ds.sampling, "samples": len(ds)}

@@ -1,32 +1,16 @@
 """The generic conditional-GAN trainer: one loop for every stage.
 
-How a stage plugs in
---------------------
-A stage writes a *task*: an object with the methods of `GanTask` below (duck typing; subclassing is
-optional) and a config dataclass registered with `models.config.register_task_config`. The trainer
-owns everything that does not depend on the stage: device choice, mixed precision, DistributedDataParallel,
-the data order, Adam optimisers, the learning-rate schedule, checkpoints, resume, CSV / TensorBoard logs,
-progress records and PNG snapshots. One step is
+A stage plugs in with a task (`models/task.py`, `GanTask`: networks, losses, prediction) and a config
+dataclass (the stage registry, `models/stages.py`). The trainer owns everything that does not depend
+on the stage: device choice, mixed precision, DistributedDataParallel, the data order, Adam optimisers,
+the learning-rate schedule, checkpoints, resume, CSV / TensorBoard logs, progress records and PNG
+snapshots. Every module of `task.build_networks()` gets its own Adam (lr, betas from `[optim]`).
 
-    task.set_input(batch, device)            # move / reshape the batch, keep what the losses need
-    task.forward(G)                          # generator forward, keep the prediction
-    if "D" in networks:                      # discriminator step (skipped for a task without D)
-        terms = task.d_losses(D)             # dict of already-weighted loss terms; their sum is minimised
-        (sum of terms).backward(); Adam step on D
-    terms = task.g_losses(D_bare or None)    # D is passed unwrapped, with requires_grad off
-    (sum of terms).backward(); Adam step on G
-
-`task.build_networks()` returns `{"G": module}` or `{"G": module, "D": module}`; every module gets its
-own Adam (lr, betas from `[optim]`). Loss dicts are named terms, e.g. `{"G_gan": .., "G_l1": ..}`, logged
-as they are plus `G_total` / `D_total`. `task.snapshot()` returns an RGB uint8 image [H, W, 3] of the
-last batch for the PNG grid (or None). `task.extra_state()` / `load_extra_state()` may carry more.
-
-Run folder (rank 0 writes): `config.toml`-equivalent `config.json`, `log.csv`, `tb/` (TensorBoard),
-`images/step-NNNNNNN.png`, `checkpoint.pt` (the latest; written atomically). A checkpoint holds the
-models, optimisers, AMP scaler, step, epoch, config, the rig JSON read from the data and a data
-description, so `--resume` continues identically: the data order is a pure function of (seed, epoch)
-(`DistributedSampler`) and a resumed epoch skips the batches already seen; the learning rate is a pure
-function of the epoch.
+Run folder (rank 0 writes): `config.json`, `log.csv`, `tb/` (TensorBoard, when it is installed),
+`images/step-NNNNNNN.png`, `checkpoint.pt` (the latest; models/checkpoints.py says what it holds).
+`--resume` continues identically: the data order is a pure function of (seed, epoch)
+(`DistributedSampler`), a resumed epoch skips the batches already seen, the learning rate is a pure
+function of the epoch, and log rows written after the checkpoint are dropped before they are redone.
 
 Several GPUs: launch with `torchrun --nproc_per_node K rimr train ...`; the trainer reads the torchrun
 environment, wraps the networks in DDP, splits the data with DistributedSampler (each rank a batch of
@@ -43,7 +27,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Protocol
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -54,24 +38,12 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file, write_json
 
+from .checkpoints import read_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .config import Config
+from .device import choose_device
+from .task import GanTask
 
 log = logging.getLogger(__name__)
-
-CHECKPOINT_FORMAT = "rimr-checkpoint"
-CHECKPOINT_VERSION = 1
-
-
-class GanTask(Protocol):
-    """What a stage provides to the trainer (see the module docstring)."""
-
-    def build_networks(self) -> dict[str, nn.Module]: ...
-    def set_input(self, batch: dict[str, Any], device: torch.device) -> None: ...
-    def forward(self, G: nn.Module) -> None: ...
-    def d_losses(self, D: nn.Module) -> dict[str, torch.Tensor]: ...
-    def g_losses(self, D: nn.Module | None) -> dict[str, torch.Tensor]: ...
-    def snapshot(self) -> np.ndarray | None: ...
-
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -92,17 +64,6 @@ def init_distributed(device_kind: str) -> DistInfo:
     if not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
     return DistInfo(dist.get_rank(), int(os.environ.get("LOCAL_RANK", "0")), dist.get_world_size())
-
-
-def choose_device(setting: str, info: DistInfo) -> torch.device:
-    """The one place that picks the compute device: CUDA when asked for or present, else CPU."""
-    if setting == "cuda" or (setting == "auto" and torch.cuda.is_available()):
-        if not torch.cuda.is_available():
-            raise RimrError("train.device = 'cuda' but no CUDA device is available")
-        torch.cuda.set_device(info.local_rank)
-        torch.backends.cudnn.benchmark = True  # fixed input sizes: let cuDNN pick the fastest 3D convs
-        return torch.device("cuda", info.local_rank)
-    return torch.device("cpu")
 
 
 def amp_dtype(setting: str, device: torch.device) -> torch.dtype | None:
@@ -151,23 +112,6 @@ def _worker_init(worker_id: int) -> None:
     random.seed(seed)
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read and check a trainer checkpoint (a one-line RimrError if it is not one)."""
-    path = Path(path)
-    if not path.is_file():
-        raise RimrError(f"{path}: checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many types for a damaged file
-        raise RimrError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise RimrError(f"{path}: not a rimr checkpoint")
-    if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise RimrError(f"{path}: checkpoint version {ckpt.get('version')} is not supported "
-                        f"(this code reads {CHECKPOINT_VERSION})")
-    return ckpt
-
-
 class Trainer:
     """Train one task on one dataset into a run folder.
 
@@ -189,7 +133,7 @@ class Trainer:
         self.on_log = on_log
         self.dist = init_distributed("cuda" if config.train.device != "cpu" and torch.cuda.is_available()
                                      else "cpu")
-        self.device = choose_device(config.train.device, self.dist)
+        self.device = choose_device(config.train.device, self.dist.local_rank)
         self.amp = amp_dtype(config.train.amp, self.device)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp == torch.float16)
 
@@ -222,20 +166,19 @@ class Trainer:
         self._resumable: _ResumableSampler | None = None
         self._csv_fields: list[str] | None = None
         self._tb = None
+        self._tb_missing = False
 
     # ------------------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
         return {
-            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "stage": self.config.stage, "config": self.config.to_dict(),
             "rig": self.rig_json, "data_info": self.data_info,
             "step": self.step, "epoch": self.step // max(1, self.steps_per_epoch),
             "models": {k: v.state_dict() for k, v in self.bare.items()},
             "optimizers": {k: v.state_dict() for k, v in self.optimizers.items()},
             "scaler": self.scaler.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
-            "extra": self.task.extra_state() if hasattr(self.task, "extra_state") else None,
+            "rng": rng_state(),
+            "extra": self.task.extra_state(),
         }
 
     def load_state_dict(self, ckpt: dict[str, Any], source: str = "checkpoint") -> None:
@@ -251,29 +194,39 @@ class Trainer:
         except (RuntimeError, ValueError, KeyError) as exc:
             raise RimrError(f"{source}: does not fit this configuration ({str(exc).splitlines()[0]})") from None
         self.scaler.load_state_dict(ckpt["scaler"])
-        rng = ckpt.get("rng") or {}
-        if rng.get("torch") is not None:
-            torch.set_rng_state(rng["torch"])
-            np.random.set_state(rng["numpy"])
-            random.setstate(rng["python"])
-            if rng.get("cuda") is not None and torch.cuda.is_available():
-                torch.cuda.set_rng_state_all(rng["cuda"])
-        if ckpt.get("extra") is not None and hasattr(self.task, "load_extra_state"):
+        set_rng_state(ckpt["rng"])
+        if ckpt.get("extra") is not None:
             self.task.load_extra_state(ckpt["extra"])
         self.step = int(ckpt["step"])
 
     def resume(self, path: str | Path | None = None) -> None:
+        """Continue from a checkpoint (default RUN/checkpoint.pt) of this stage and this data's rig."""
         path = Path(path) if path else self.run_dir / "checkpoint.pt"
-        self.load_state_dict(load_checkpoint(path), str(path))
+        ckpt = read_checkpoint(path)
+        if self.rig_json is not None and ckpt.get("rig") not in (None, self.rig_json):
+            raise RimrError(f"{path}: was trained on data with another rig than this run's data")
+        self.load_state_dict(ckpt, str(path))
+        self._trim_log()
         log.info("resumed from %s at step %d", path, self.step)
+
+    def _trim_log(self) -> None:
+        """Drop the log rows of steps after the checkpoint: the resumed run logs them again."""
+        path = self.run_dir / "log.csv"
+        if not path.is_file() or not self.dist.is_main:
+            return
+        with path.open(newline="") as f:
+            rows = list(csv.reader(f))
+        if not rows:
+            return
+        kept = [rows[0]] + [r for r in rows[1:] if r and int(float(r[0])) <= self.step]
+        if len(kept) != len(rows):
+            with atomic_file(path) as tmp, tmp.open("w", newline="") as f:
+                csv.writer(f).writerows(kept)
 
     def save_checkpoint(self) -> Path | None:
         if not self.dist.is_main:
             return None
-        path = self.run_dir / "checkpoint.pt"
-        with atomic_file(path) as tmp:
-            torch.save(self.state_dict(), tmp)
-        return path
+        return save_checkpoint(self.state_dict(), self.run_dir / "checkpoint.pt")
 
     # ------------------------------------------------------------------------------- loop
     def _loader(self, epoch: int, skip_batches: int) -> DataLoader:
@@ -381,15 +334,18 @@ class Trainer:
                     csv.writer(f).writerow(self._csv_fields)
         with path.open("a", newline="") as f:
             csv.writer(f).writerow([record.get(k, "") for k in self._csv_fields])
-        try:
-            if self._tb is None:
+        if self._tb is None and not self._tb_missing:
+            try:
                 from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # tensorboard comes with the train extra; the CSV log is complete without it
+                log.info("tensorboard is not installed (pip install 'rimr[train]'): no %s", self.run_dir / "tb")
+                self._tb_missing = True
+            else:
                 self._tb = SummaryWriter(str(self.run_dir / "tb"))
+        if self._tb is not None:
             for k, v in record.items():
                 if k not in ("step", "epoch"):
                     self._tb.add_scalar(k, v, record["step"])
-        except ImportError:  # tensorboard is optional at run time
-            pass
         if self.on_log is not None:
             self.on_log(record)
 

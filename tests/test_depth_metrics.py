@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from rimr.models.depth_metrics import (fit_ground_box, min_area_rectangle, summarise, surface_overlap,
+from rimr.models.depth_metrics import (fit_ground_box, min_area_rectangle, summarize, surface_overlap,
                                        view_metrics, yaw_difference_deg)
 from rimr.simulator.geometry import invert_pose, look_at, yaw_pose
 from rimr.simulator.radar.rig import Camera
@@ -117,7 +117,7 @@ def test_empty_prediction_and_summary():
     m = view_metrics(np.zeros_like(gt), gt, K, LEVEL)
     assert m["missed_pct"] == 100.0 and m["fictitious_pct"] == 0.0 and math.isnan(m["ranging_error_m"])
     assert view_metrics(gt, np.zeros_like(gt), K, LEVEL) is None
-    s = summarise([m, view_metrics(gt, gt, K, LEVEL), view_metrics(gt, gt, K, LEVEL)])
+    s = summarize([m, view_metrics(gt, gt, K, LEVEL), view_metrics(gt, gt, K, LEVEL)])
     assert s["count"] == 3 and s["empty_predictions"] == 1
     assert s["missed_pct"] == {"median": 0.0, "mean": pytest.approx(100.0 / 3)}
     assert s["ranging_error_m"] == {"median": 0.0, "mean": 0.0}

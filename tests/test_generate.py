@@ -21,19 +21,14 @@ from rimr.cli.sim import main
 from rimr.dataset.shards import open_dataset
 from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
 
+from cli_runs import run_main
+
 os.environ["RIMR_CODE_REVISION"] = "test"  # shard bytes must not depend on commits made meanwhile
 
 
 def run_cli(argv, capsys):
     """Run rimr-sim in-process; returns (exit status, stdout, stderr)."""
-    capsys.readouterr()
-    try:
-        main([str(a) for a in argv])
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out = capsys.readouterr()
-    return code, out.out, out.err
+    return run_main(main, argv, capsys)
 
 
 @pytest.fixture(scope="module")
@@ -250,7 +245,7 @@ def test_ctrl_c_dropped_by_python_in_a_weakref_callback_still_stops_the_command(
 
     import click
 
-    from rimr.cli import common, training
+    from rimr.cli import common, stages
     from rimr.cli.sim_generate import _Progress
 
     dropped, steps = [], []
@@ -283,7 +278,7 @@ def test_ctrl_c_dropped_by_python_in_a_weakref_callback_still_stops_the_command(
     with pytest.raises(KeyboardInterrupt):
         _Progress(3, "generate")(1)
     with pytest.raises(KeyboardInterrupt):
-        training.progress({"step": 1, "epoch": 0, "lr": 1e-3, "it_per_s": 1.0, "eta_s": 1.0})
+        stages.progress({"step": 1, "epoch": 0, "lr": 1e-3, "it_per_s": 1.0, "eta_s": 1.0})
 
 
 def test_views_cached_cubes_and_sar_reference(assets, tmp_path, capsys):
@@ -412,7 +407,6 @@ def test_rimr_sim_runs_without_the_training_libraries(assets, tmp_path):
 
 
 def test_shards_record_the_library_versions_their_bytes_depend_on(reference):
-    import embreex  # noqa: F401
     from importlib.metadata import version
     gen = open_dataset(reference).attr_json("generator")
     libs = gen["libraries"]

@@ -61,21 +61,21 @@ def test_stage1_with_two_workers_matches_one_process(data):
 
 
 def test_stage1_cubes_made_on_the_device_match_the_loaders(data):
-    from rimr.cli.stage1 import data_info_of
-    from rimr.models.config import ConfigError, load_config
-    from rimr.models.stage1 import Stage1Task
+    from rimr.models.config import ConfigError
+    from rimr.models.stage1_task import Stage1Task, data_info
+    from rimr.models.stages import load_config
     cpu = torch.device("cpu")
     made_by_loader = next(iter(DataLoader(Stage1Dataset(data, split=None, cube_source="if"), batch_size=4)))
     ds = Stage1Dataset(data, split=None, return_if=True)
     raw = next(iter(DataLoader(ds, batch_size=4)))
     cfg = load_config("cpu", ["task.cube_maker=device"], stage="stage1")
-    task = Stage1Task(cfg, data_info_of(ds, data, None), losses=False, rig=ds.rig)
+    task = Stage1Task(cfg, data_info(ds), losses=False, rig=ds.rig)
     cubes = task.cube_of_batch(raw, cpu)
     assert cubes.shape == made_by_loader["cube"].shape == (4, 64, 64, 256)
     np.testing.assert_allclose(cubes.numpy(), made_by_loader["cube"].numpy(), rtol=0, atol=1e-5)
     assert torch.equal(task.cube_of_batch(made_by_loader, cpu), made_by_loader["cube"])
     with pytest.raises(ValueError, match="rig"):
-        Stage1Task(cfg, data_info_of(ds, data, None), losses=False).cube_of_batch(raw, cpu)
+        Stage1Task(cfg, data_info(ds), losses=False).cube_of_batch(raw, cpu)
     with pytest.raises(ConfigError, match="cube_maker"):
         load_config("cpu", ["task.cube_maker=gpu"], stage="stage1")
 

@@ -3,7 +3,8 @@ kinds of presets (rigs, scenarios, training configs, reproduction plans)."""
 import pytest
 
 from rimr.cli.reproduce import PLANS, ReproducePlan, load_plan
-from rimr.models.config import ConfigError, load_config, preset_names
+from rimr.models.config import ConfigError, preset_names
+from rimr.models.stages import load_config
 from rimr.simulator.errors import RimrError
 from rimr.simulator.presets import PresetKind, build_dataclass, deep_merge, load
 from rimr.simulator.radar.rig import RigError, load_rig, rig_presets

@@ -62,7 +62,7 @@ def _constant_depth_stage1(src, dst, depth_m):
     """A Stage-1 checkpoint whose generator predicts `depth_m` at every pixel: a model with a known answer."""
     import torch
 
-    from rimr.models.trainer import load_checkpoint
+    from rimr.models.stages import load_checkpoint
 
     ckpt = load_checkpoint(src)
     g = ckpt["models"]["G"]

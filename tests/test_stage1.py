@@ -12,15 +12,17 @@ from torch.utils.data import Dataset
 
 from rimr.cli.main import cli
 from rimr.dataset import processing
-from rimr.dataset.shards import open_dataset, write_manifest, write_shard
+from rimr.dataset.shards import open_dataset
 from rimr.models.classical import classical_depth
-from rimr.models.config import load_config
-from rimr.models.stage1 import Stage1Task, build_task, orient_cube, skip_map
+from rimr.models.stage1_networks import orient_cube, skip_map
+from rimr.models.stage1_task import Stage1Task
+from rimr.models.stages import load_config
 from rimr.models.trainer import Trainer
 from rimr.simulator.geometry import spherical_to_sensor
 from rimr.simulator.radar.rig import load_rig
-from rimr.simulator.radar.signal import synthesize_if
-from rimr.simulator.radar.targets import PointTarget, point_targets
+from rimr.simulator.radar.targets import PointTarget
+
+from tiny_datasets import point_target_if, write_radar_dataset
 
 PAPER_INFO = {"cube_shape": [64, 64, 256], "image_size": [256, 256]}
 
@@ -104,7 +106,7 @@ def test_orientation_and_skip_map():
 def test_one_training_step_and_seed(tmp_path):
     def run(seed, folder):
         cfg = load_config("cpu", ["train.device=cpu", "train.num_workers=0", f"train.seed={seed}"], stage="stage1")
-        tr = Trainer(cfg, TinyStage1(4), tmp_path / folder, build_task, data_info=PAPER_INFO)
+        tr = Trainer(cfg, TinyStage1(4), tmp_path / folder, Stage1Task, data_info=PAPER_INFO)
         before = {k: [p.detach().clone() for p in n.parameters()] for k, n in tr.bare.items()}
         out = tr.train_step(next(iter(tr._loader(0, 0))))
         return tr, before, out
@@ -152,14 +154,10 @@ def test_foreground_head_separates_depth_from_the_surface_decision():
     assert torch.allclose(task.fake, torch.full_like(task.fake, 0.2))  # the composite D sees
 
 
-def _point_target_if(rig, target):
-    return synthesize_if(point_targets([target], rig), rig, method="direct").astype(np.complex64)
-
-
 def test_classical_baseline_finds_a_point_target():
     rig = load_rig("3drimr-2snap", {"camera": {"width": 128, "height": 96}})
     t = PointTarget(5.0, 10.0, 5.0, 1.0)
-    cube = processing.radar_cube(_point_target_if(rig, t), rig)
+    cube = processing.radar_cube(point_target_if(rig, t), rig)
     k = rig.camera.intrinsics
     p = spherical_to_sensor(t.range_m, math.radians(t.azimuth_deg), math.radians(t.elevation_deg))
     u, v = int(p[0] / p[2] * k[0, 0] + k[0, 2]), int(p[1] / p[2] * k[1, 1] + k[1, 2])
@@ -171,41 +169,6 @@ def test_classical_baseline_finds_a_point_target():
 
 
 # ------------------------------------------------------------------------------------ end to end
-def _write_tiny_dataset(root, n_samples=4, n_views=2):
-    rig = load_rig("3drimr-2snap", {"camera": {"width": 64, "height": 48}})
-    rng = np.random.default_rng(0)
-    k = rig.camera.intrinsics
-    sig = np.zeros((n_samples, n_views, rig.num_antennas, rig.chirp.num_samples), np.complex64)
-    depth = np.zeros((n_samples, n_views, 48, 64), np.float32)
-    for s in range(n_samples):
-        for v in range(n_views):
-            r, az = 4.0 + 0.5 * s, -10.0 + 8.0 * v
-            sig[s, v] = _point_target_if(rig, PointTarget(r, az, 0.0, 5.0))
-            p = spherical_to_sensor(r, math.radians(az), 0.0)
-            u = int(p[0] / p[2] * k[0, 0] + k[0, 2])
-            depth[s, v, 20:28, max(0, u - 6):u + 6] = p[2]
-    sig += (rng.normal(size=sig.shape) * 1e-7).astype(np.complex64)
-    poses = np.tile(rig.views.poses()[:n_views].astype(np.float32), (n_samples, 1, 1, 1))
-    arrays = {"radar/if": sig, "radar/antennas": rig.virtual_positions_m.astype(np.float32),
-              "radar/tx": rig.tx_positions_m.astype(np.float32), "radar/rx": rig.rx_positions_m.astype(np.float32),
-              "camera/depth": depth, "camera/intrinsics": k.astype(np.float32), "pose/sensor_to_world": poses,
-              "object/points": rng.random((n_samples, 32, 3), dtype=np.float32),
-              "object/to_world": np.tile(np.eye(4, dtype=np.float32), (n_samples, 1, 1)),
-              "object/box": rng.random((n_samples, 7), dtype=np.float32),
-              "object/mesh": np.array(["box"] * n_samples), "object/category": np.array(["sedan"] * n_samples),
-              "sample/seed": np.arange(n_samples, dtype=np.int64)}
-    attrs = {"rig": rig.to_json(), "scene": {"ground": False}, "generator": {"version": "test"}}
-    root.mkdir()
-    entries = []
-    for j in range(2):  # two shards of two samples each
-        part = {key: (val if val.ndim < 1 or key in ("radar/antennas", "radar/tx", "radar/rx", "camera/intrinsics")
-                      else val[2 * j:2 * j + 2]) for key, val in arrays.items()}
-        name = f"shard-{j:05d}.h5"
-        entries.append({"file": name, "num_samples": 2, "sha256": write_shard(root / name, part, attrs)})
-    write_manifest(root, entries, config_hash="tiny", split=["train", "train", "train", "test"])
-    return rig
-
-
 def _cli(args):
     try:
         cli.main(args=args, prog_name="rimr", standalone_mode=False)
@@ -215,12 +178,12 @@ def _cli(args):
 
 def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
     data, run, pred, ev = tmp_path / "data", tmp_path / "run", tmp_path / "pred", tmp_path / "eval"
-    _write_tiny_dataset(data)
+    write_radar_dataset(data)
     common = ["--data", str(data), "--config", "cpu", "--set", "train.num_workers=0", "--set", "optim.batch_size=2",
               "--set", "task.output_size=[32, 32]", "--set", "train.log_every=1"]
     _cli(["train", "stage1", *common, "--out", str(run), "--max-steps", "2"])
     _cli(["train", "stage1", *common, "--out", str(run), "--max-steps", "4", "--resume"])
-    from rimr.models.trainer import load_checkpoint
+    from rimr.models.stages import load_checkpoint
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert ckpt["step"] == 4 and ckpt["data_info"]["image_size"] == [48, 64]
     assert json.loads(ckpt["rig"])["camera"]["width"] == 64

@@ -3,12 +3,16 @@ import numpy as np
 import pytest
 import torch
 
-from rimr.models.config import ConfigError, load_config
+from rimr.models.config import ConfigError
+from rimr.models.stages import load_config
 from rimr.models.pointcloud_io import read_ply, write_ply
-from rimr.models.stage2 import VARIANTS, PointNetEncoder, build_networks, get_variant
-from rimr.models.stage2_task import BoxCloudDataset, make_task
+from rimr.models.stage2_networks import VARIANTS, PointNetEncoder, build_networks, get_variant
+from rimr.models.stage2_task import Stage2Task
 from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
+
+from box_clouds import BoxCloudDataset
+from tiny_datasets import write_box_dataset
 
 TINY = ["task.n_points=64", "task.m_points=64", "task.mlp1=[16, 32]", "task.mlp2=[32, 64]",
         "task.fc_hidden=[64, 64]", "task.d_hidden=32", "task.fold_coarse_points=8", "task.fold_grid=2", "task.fold_hidden=[32, 32]",
@@ -49,7 +53,7 @@ def test_encoder_is_permutation_invariant():
 
 @pytest.mark.parametrize("variant", ["3drimr", "fold"])
 def test_canonical_yaw_makes_the_generator_turn_with_its_input(variant):
-    from rimr.models.stage2 import canonical_yaw
+    from rimr.models.stage2_networks import canonical_yaw
     torch.manual_seed(0)
     x = torch.randn(3, 200, 3) * torch.tensor([2.0, 0.8, 0.5])  # car-like footprints, long along x
     x[:, :30, 0] += 2.5  # one end heavier: the sign of the axis is defined
@@ -95,7 +99,7 @@ def test_variant_registry_and_config_checks():
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_one_training_step_per_variant(tmp_path, variant):
-    tr = Trainer(tiny_config(variant), tiny_data(), tmp_path, make_task)
+    tr = Trainer(tiny_config(variant), tiny_data(), tmp_path, Stage2Task)
     before = {k: params(v) for k, v in tr.bare.items()}
     losses = tr.fit(max_steps=1)
     assert all(np.isfinite(v) for v in losses.values())
@@ -112,7 +116,7 @@ def test_one_training_step_per_variant(tmp_path, variant):
 def test_seed_reproduces_and_differs(tmp_path):
     runs = []
     for i, seed in enumerate((7, 7, 8)):
-        tr = Trainer(tiny_config("3drimr", f"train.seed={seed}"), tiny_data(), tmp_path / str(i), make_task)
+        tr = Trainer(tiny_config("3drimr", f"train.seed={seed}"), tiny_data(), tmp_path / str(i), Stage2Task)
         tr.fit(max_steps=3)
         runs.append(params(tr.bare["G"]))
     assert torch.equal(runs[0], runs[1])
@@ -121,11 +125,11 @@ def test_seed_reproduces_and_differs(tmp_path):
 
 def test_resume_continues_identically(tmp_path):
     data = tiny_data(12)  # 3 batches per epoch: the resume lands mid-epoch
-    straight = Trainer(tiny_config("3drimr"), data, tmp_path / "a", make_task)
+    straight = Trainer(tiny_config("3drimr"), data, tmp_path / "a", Stage2Task)
     straight.fit(max_steps=5)
-    first = Trainer(tiny_config("3drimr"), data, tmp_path / "b", make_task)
+    first = Trainer(tiny_config("3drimr"), data, tmp_path / "b", Stage2Task)
     first.fit(max_steps=2)
-    resumed = Trainer(tiny_config("3drimr"), data, tmp_path / "b", make_task)
+    resumed = Trainer(tiny_config("3drimr"), data, tmp_path / "b", Stage2Task)
     resumed.resume()
     assert resumed.step == 2
     resumed.fit(max_steps=5)
@@ -134,7 +138,7 @@ def test_resume_continues_identically(tmp_path):
 
 
 def test_snapshot_is_an_image(tmp_path):
-    tr = Trainer(tiny_config("fold", "train.image_every=1"), tiny_data(), tmp_path, make_task)
+    tr = Trainer(tiny_config("fold", "train.image_every=1"), tiny_data(), tmp_path, Stage2Task)
     tr.fit(max_steps=1)
     img = tr.task.snapshot()
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
@@ -173,43 +177,6 @@ def test_ply_reader_rejects_bad_files(tmp_path):
     bad.write_bytes(good.read_bytes()[:-7])
     with pytest.raises(RimrError, match="truncated"):
         read_ply(bad)
-
-
-# ------------------------------------------------------------------ a tiny dataset in the shard format
-def write_box_dataset(root, n_samples=8, gt_points=200, width=48, height=36, seed=0):
-    """Car-sized boxes seen by the rig's four views: z-buffered depth images of dense surface samples,
-    GT surface points, boxes; written with the project's shard writer so Stage2Dataset reads it."""
-    from rimr.dataset.backproject import points_to_depth
-    from rimr.dataset.shards import write_manifest, write_shard
-    from rimr.models.stage2_task import _box_surface
-    from rimr.simulator.geometry import invert_pose, transform_points
-    from rimr.simulator.radar.rig import load_rig
-
-    rig = load_rig("3drimr-2snap", {"camera": {"width": width, "height": height}})
-    poses = rig.views.poses()  # V 4 4
-    k = rig.camera.intrinsics
-    rng = np.random.default_rng(seed)
-    depth = np.zeros((n_samples, len(poses), height, width), np.float32)
-    gts, boxes = [], []
-    for s in range(n_samples):
-        dims, yaw = rng.uniform([3.5, 1.5, 1.2], [5.0, 2.0, 1.8]), rng.uniform(-np.pi, np.pi)
-        c, sn = np.cos(yaw), np.sin(yaw)
-        rot = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]])
-        centre = np.array([0.0, 0.0, dims[2] / 2])
-        gts.append(_box_surface(rng, dims, gt_points) @ rot.T + centre)
-        dense = _box_surface(rng, dims, 40000) @ rot.T + centre
-        for v, pose in enumerate(poses):
-            depth[s, v] = points_to_depth(transform_points(invert_pose(pose), dense), k, height, width)
-        boxes.append([*centre, *dims, yaw])
-    arrays = {"camera/depth": depth, "camera/intrinsics": k.astype(np.float32),
-              "pose/sensor_to_world": np.tile(poses.astype(np.float32), (n_samples, 1, 1, 1)),
-              "object/points": np.array(gts, np.float32), "object/box": np.array(boxes, np.float32)}
-    root.mkdir(parents=True, exist_ok=True)
-    sha = write_shard(root / "shard-00000.h5", arrays, {"rig": rig.to_json(), "scene": {}, "generator": {}})
-    split = ["train"] * (n_samples - 2) + ["test"] * 2
-    write_manifest(root, [{"file": "shard-00000.h5", "num_samples": n_samples, "sha256": sha}],
-                   config_hash="test", split=split, extra={"expected_shards": [0]})
-    return root
 
 
 def test_stage2_dataset_coarse_cloud_lies_on_the_box(tmp_path):

@@ -8,9 +8,11 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from rimr.models.config import (Config, ConfigError, OptimConfig, TrainConfig, load_config, parse_override,
-                                register_task_config)
-from rimr.models.trainer import Trainer, load_checkpoint
+from rimr.models.checkpoints import read_checkpoint as load_checkpoint
+from rimr.models.config import Config, ConfigError, OptimConfig, TrainConfig, parse_override
+from rimr.models.stages import load_config
+from rimr.models.task import GanTask
+from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
 
 
@@ -20,7 +22,6 @@ class ToyConfig:
     use_d: bool = True
 
 
-register_task_config("toy", ToyConfig)
 
 
 class ToyData(Dataset):
@@ -38,15 +39,17 @@ class ToyData(Dataset):
         return {"x": self.x[i], "y": self.y[i], "index": i}
 
 
-class ToyTask:
+class ToyTask(GanTask):
     def __init__(self, config, info):
         self.cfg = config.task
         self.seen = []
 
+    def build_generator(self):
+        return nn.Sequential(nn.Linear(4, self.cfg.width), nn.BatchNorm1d(self.cfg.width), nn.ReLU(),
+                             nn.Linear(self.cfg.width, 3))
+
     def build_networks(self):
-        G = nn.Sequential(nn.Linear(4, self.cfg.width), nn.BatchNorm1d(self.cfg.width), nn.ReLU(),
-                          nn.Linear(self.cfg.width, 3))
-        nets = {"G": G}
+        nets = {"G": self.build_generator()}
         if self.cfg.use_d:
             nets["D"] = nn.Sequential(nn.Linear(7, self.cfg.width), nn.LeakyReLU(0.2), nn.Linear(self.cfg.width, 1))
         return nets
@@ -68,6 +71,9 @@ class ToyTask:
         if D is not None:
             out["G_gan"] = ((D(torch.cat([self.x, self.fake], 1)) - 1) ** 2).mean()
         return out
+
+    def predict(self, G, x):
+        return G(x)
 
     def snapshot(self):
         return np.full((4, 6, 3), 128, np.uint8)
@@ -131,7 +137,7 @@ def test_checkpoint_round_trip_and_contents(tmp_path):
     ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
     assert ckpt["step"] == 3 and ckpt["epoch"] == 1 and ckpt["stage"] == "toy"
     assert ckpt["rig"] == '{"name": "r"}' and ckpt["data_info"] == {"size": 3}
-    assert Config.from_dict(ckpt["config"]) == Config.from_dict(tr.config.to_dict())
+    assert Config.from_dict(ckpt["config"], ToyConfig) == tr.config
     assert set(ckpt["models"]) == {"G", "D"} and set(ckpt["optimizers"]) == {"G", "D"}
     other = Trainer(toy_config(seed=99), ToyData(), tmp_path / "o", ToyTask)
     other.load_state_dict(ckpt)

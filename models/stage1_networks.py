@@ -1,11 +1,12 @@
-"""Stage 1 of 3DRIMR: radar cube -> depth image conditional GAN (paper section III-B).
+"""Stage 1 of 3DRIMR, the networks: G_r2i (radar cube -> depth image) and D_r2i, and their config.
 
 G_r2i: a 3D-conv encoder (6 layers; LeakyReLU then BatchNorm, as the paper orders them; each of the
 first five halves every cube axis, the sixth spans what is left, giving a 1 x 1 x 1 code) and a 2D
 transposed-conv decoder (9 layers; ReLU then BatchNorm). Layer 1 grows the code to 1/32 of the cube's
 angular size, layers 2-6 double it back to the cube's (elevation, azimuth) size, where the skip map
 (the `skip_values` largest intensities along range of every angle cell, sorted, an 8-channel map) is
-concatenated; layers 7-8 upsample towards the output size, layer 9 maps to one channel and a sigmoid.
+concatenated; layers 7-8 upsample towards the output size, layer 9 maps to one channel and a sigmoid
+(two channels with the foreground head, see models/stage1_task.py).
 
 D_r2i: the same 3D encoder for the cube (its own weights), a 9-layer 2D conv encoder for the depth
 image (LeakyReLU then BatchNorm), the two codes concatenated, two 1 x 1 convolutions with LeakyReLU +
@@ -15,35 +16,18 @@ Orientation: the dataset's cube is [azimuth, elevation, range] with azimuth and 
 increasing order (dataset.processing). The networks see [elevation (top row = highest), azimuth
 (left = most negative, i.e. leftmost in the image), range], so the skip map lies like the depth
 image (rows down = elevation down, columns right = azimuth right) and convolutions align.
-
-Depth is handled normalised, d / max_depth_m in [0, 1], 0 = no surface (the sigmoid output). Losses:
-D = LSGAN, mean of MSE(D(cube, real), 1) and MSE(D(cube, fake), 0); G = gan_weight * MSE(D(cube,
-fake), 1) + l1_weight * |fake - real| + perceptual_weight * L_p(fake, real) (paper: 1, 1000, 20).
-
-Foreground head (our option `task.foreground_head`, off in the paper preset). With one sigmoid
-channel, "no surface" is depth 0, so wherever G is unsure whether a pixel is object or background
-(every silhouette, every faint part) the L1 optimum is a blend between 0 and the object's depth: a
-point floating in front of the object. Such points decide closest-point ranging and land in Stage 2's
-coarse cloud. With the head, layer 9 gives two channels: depth d in [0, 1] (sigmoid) and a foreground
-logit f. Losses: l1_weight * mean(|d - real| over true-surface pixels, 0 elsewhere) (the paper's L1 on
-the pixels where depth is defined) + foreground_weight * BCE(f, real > 0) + the GAN and perceptual
-terms on the composite d * sigmoid(f), which D and VGG see as the depth image. A prediction is d where
-f > 0 (probability 1/2), else no surface: depth and the decision to draw a surface no longer mix.
 """
 from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import ConfigError, register_task_config
-from .depth_filter import drop_flying_pixels
-from .perceptual import BACKBONES, CONV_NAMES, DEFAULT_LAYERS, PerceptualLoss
+from .config import ConfigError
+from .perceptual import BACKBONES, CONV_NAMES, DEFAULT_LAYERS
 
 
 #: see Stage1Config.cube_maker
@@ -129,8 +113,6 @@ class Stage1Config:
                               "divisible by 32 and range >= 32 (5 halvings); change task.cube_pool")
         return shape
 
-
-register_task_config("stage1", Stage1Config)
 
 #: initial bias of G's last layer: sigmoid(-4) = 0.018, below any foreground depth / max_depth_m
 OUTPUT_BIAS_INIT = -4.0
@@ -273,153 +255,3 @@ def init_weights(net: nn.Module, std: float = 0.02) -> None:
         elif isinstance(m, (nn.BatchNorm2d, nn.BatchNorm3d)):
             nn.init.normal_(m.weight, 1.0, std)
             nn.init.zeros_(m.bias)
-
-
-# ------------------------------------------------------------------------------------------ the task
-def resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """[B, H, W] metric depth -> [B, h, w], each output pixel the input pixel at its centre (0 stays 0)."""
-    if tuple(depth.shape[-2:]) == tuple(size):
-        return depth
-    return F.interpolate(depth[:, None], size=size, mode="nearest-exact")[:, 0]
-
-
-def scale_intrinsics(k: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """K of a camera resampled from (H, W) to (h, w) (pixel centres at u + 0.5 in both)."""
-    sy, sx = to_size[0] / from_size[0], to_size[1] / from_size[1]
-    return np.diag([sx, sy, 1.0]) @ np.asarray(k, np.float64)
-
-
-class Stage1Task:
-    """The Stage-1 GAN task for `models.trainer.Trainer`.
-
-    data_info: {"cube_shape": [Az, El, R], "image_size": [H, W]} of the dataset.
-    """
-
-    def __init__(self, config, data_info: dict[str, Any], losses: bool = True, rig=None) -> None:
-        self.cfg: Stage1Config = config.task
-        self.rig = rig  # the data's Rig: needed only for batches of IF samples (cube_maker = "device")
-        self.data_cube = tuple(int(v) for v in data_info["cube_shape"])
-        self.image_size = tuple(int(v) for v in data_info["image_size"])
-        self.net_cube = self.cfg.network_cube_shape(self.data_cube)
-        self.out_size = self.image_size if self.cfg.output_size == (0, 0) else tuple(self.cfg.output_size)
-        self.perceptual = PerceptualLoss(self.cfg.perceptual_backbone, self.cfg.perceptual_layers) \
-            if losses and self.cfg.perceptual_weight > 0 else PerceptualLoss("off")
-
-    def build_networks(self) -> dict[str, nn.Module]:
-        G = GeneratorR2I(self.cfg, self.net_cube, self.out_size)
-        D = DiscriminatorR2I(self.cfg, self.net_cube, self.out_size)
-        init_weights(G)
-        init_weights(D)
-        # Most pixels are background (depth 0): start the output near 0 instead of sigmoid(0) = 0.5,
-        # i.e. half the maximum depth everywhere, which the first hundreds of steps would spend undoing.
-        if G.outputs == 1:
-            nn.init.constant_(G.last.bias, OUTPUT_BIAS_INIT)
-        else:
-            with torch.no_grad():
-                G.last.bias.copy_(torch.tensor(FOREGROUND_BIAS_INIT))
-        return {"G": G, "D": D}
-
-    def prepare_cube(self, cube: torch.Tensor) -> torch.Tensor:
-        return orient_cube(cube.float(), self.cfg.cube_pool)
-
-    def cube_of_batch(self, batch: dict[str, Any], device: torch.device) -> torch.Tensor:
-        """The batch's normalised cubes [B, Az, El, R] on `device`: as given, or made there from "if"."""
-        if "if" not in batch:
-            return batch["cube"].to(device, non_blocking=True)
-        if self.rig is None:
-            raise ValueError("a batch of IF samples needs the task built with the data's rig")
-        from rimr.dataset.processing_torch import radar_cube
-        from rimr.dataset.stage1 import normalize_cube
-        return normalize_cube(radar_cube(batch["if"].to(device, non_blocking=True), self.rig))
-
-    def set_input(self, batch: dict[str, Any], device: torch.device) -> None:
-        self.perceptual.to(device)
-        self.cube = self.prepare_cube(self.cube_of_batch(batch, device))  # B 1 El Az R
-        depth = resize_depth(batch["depth"].to(device, non_blocking=True).float(), self.out_size)
-        self.real = (depth / self.cfg.max_depth_m).clamp(0, 1)[:, None]  # B 1 H W
-
-    def forward(self, G: nn.Module) -> None:
-        out = G(self.cube)
-        if out.shape[1] == 1:
-            self.fake, self.fake_depth, self.fake_logit = out, out, None  # B 1 H W
-        else:  # foreground head: the composite depth image is what D and VGG see
-            self.fake_depth, self.fake_logit = out[:, :1], out[:, 1:]
-            self.fake = self.fake_depth * torch.sigmoid(self.fake_logit)
-
-    def _judge(self, D: nn.Module, fake: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        # Real and fake go through D as one batch: D's last layers work on 1 x 1 maps, where BatchNorm
-        # over an all-real or all-fake batch would remove exactly the batch-level difference D must see.
-        n = self.real.shape[0]
-        p = D(self.cube, torch.cat([self.real, fake.to(self.real.dtype)], 0)).float()  # 2B
-        return p[:n], p[n:]
-
-    def d_losses(self, D: nn.Module) -> dict[str, torch.Tensor]:
-        p_real, p_fake = self._judge(D, self.fake.detach())
-        loss = 0.5 * (F.mse_loss(p_real, torch.ones_like(p_real)) + F.mse_loss(p_fake, torch.zeros_like(p_fake)))
-        return {"D_lsgan": loss}
-
-    def g_losses(self, D: nn.Module | None) -> dict[str, torch.Tensor]:
-        c, fake, real = self.cfg, self.fake.float(), self.real
-        if self.fake_logit is None:
-            out = {"G_l1": c.l1_weight * F.l1_loss(fake, real)}
-        else:
-            surface = (real > 0).to(real.dtype)
-            out = {"G_l1": c.l1_weight * ((self.fake_depth.float() - real).abs() * surface).mean(),
-                   "G_foreground": c.foreground_weight * F.binary_cross_entropy_with_logits(
-                       self.fake_logit.float(), surface)}
-        if D is not None and c.gan_weight > 0:
-            _, p = self._judge(D, self.fake)
-            out["G_gan"] = c.gan_weight * F.mse_loss(p, torch.ones_like(p))
-        if c.perceptual_weight > 0 and self.perceptual.net is not None:
-            out["G_perceptual"] = c.perceptual_weight * self.perceptual(fake, real)
-        return out
-
-    @torch.no_grad()
-    def predict(self, G: nn.Module, cube: torch.Tensor) -> torch.Tensor:
-        """[B, Az, El, R] dataset cubes -> [B, H, W] metric depth at the model's output size, 0 = none."""
-        out = G(self.prepare_cube(cube)).float()
-        d = out[:, 0] * self.cfg.max_depth_m
-        keep = d >= self.cfg.foreground_min_m
-        if out.shape[1] == 2:
-            keep &= out[:, 1] > 0
-        d = torch.where(keep, d, torch.zeros_like(d))
-        return drop_flying_pixels(d, self.cfg.flying_pixel_jump_m, self.cfg.flying_pixel_iterations)
-
-    def snapshot(self, rows: int = 4) -> np.ndarray:
-        """RGB grid, one row per item: cube max over range | prediction | ground truth."""
-        from matplotlib import colormaps
-        cmap = colormaps["viridis"]
-        h, w = self.out_size
-        out = []
-        for i in range(min(rows, self.cube.shape[0])):
-            proj = self.cube[i, 0].amax(-1)[None, None].float()
-            proj = F.interpolate(proj, size=(h, w), mode="nearest")[0, 0]
-            proj = proj / proj.max().clamp_min(1e-12)
-            tiles = [np.repeat(proj.cpu().numpy()[..., None], 3, -1)]
-            shown = self.fake if self.fake_logit is None else self.fake_depth * (self.fake_logit > 0)
-            for d in (shown[i, 0], self.real[i, 0]):
-                d = d.detach().float().cpu().numpy()
-                rgb = cmap(np.clip(d, 0, 1))[..., :3]
-                rgb[d <= 0] = 0.0
-                tiles.append(rgb)
-            out.append(np.concatenate(tiles, 1))
-        return (np.concatenate(out, 0) * 255).round().astype(np.uint8)
-
-
-def build_task(config, data_info: dict[str, Any], rig=None) -> Stage1Task:
-    """The `task_factory` for `Trainer` (bind `rig` with functools.partial for cube_maker = "device")."""
-    return Stage1Task(config, data_info, rig=rig)
-
-
-def load_generator(ckpt: dict[str, Any]) -> tuple[Stage1Task, GeneratorR2I]:
-    """Rebuild the task and the trained G (eval mode, CPU) from a loaded checkpoint."""
-    from .config import Config
-    config = Config.from_dict(ckpt["config"], "checkpoint")
-    task = Stage1Task(config, ckpt["data_info"], losses=False)
-    G = GeneratorR2I(task.cfg, task.net_cube, task.out_size)
-    G.load_state_dict(ckpt["models"]["G"])
-    return task, G.eval()
-
-
-def count_parameters(net: nn.Module) -> int:
-    return sum(p.numel() for p in net.parameters())

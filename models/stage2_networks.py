@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .config import ConfigError, register_task_config
+from .config import ConfigError
 
 
 @dataclass(frozen=True)
@@ -286,6 +286,3 @@ def get_variant(name: str) -> Variant:
 def build_networks(variant: Variant, cfg: Stage2Config) -> tuple[GeneratorP2P, DiscriminatorP2P | None]:
     """The generator and, for adversarial variants, the discriminator."""
     return GeneratorP2P(cfg, variant.decoder), (DiscriminatorP2P(cfg) if variant.adversarial else None)
-
-
-register_task_config("stage2", Stage2Config)

@@ -1,0 +1,177 @@
+"""One set of train / predict / evaluate commands for both stages: the same output policy, checked
+checkpoints (stage, rig, no pickled objects), one-line errors for bad options."""
+import csv
+import os
+
+import pytest
+import torch
+
+from rimr.cli.main import main
+from rimr.models.stages import load_checkpoint
+
+from cli_runs import run_main
+from tiny_datasets import write_box_dataset, write_radar_dataset
+
+STAGE1 = ["--config", "cpu", "--set", "train.num_workers=0", "--set", "optim.batch_size=2", "--set",
+          "task.output_size=[32, 32]", "--set", "train.log_every=1", "--set", "train.checkpoint_every=1000"]
+STAGE2 = ["--config", "cpu"] + [a for s in ("task.n_points=64", "task.m_points=64", "task.mlp1=[16, 32]",
+                                             "task.mlp2=[32, 64]", "task.fc_hidden=[64, 64]", "task.d_hidden=32",
+                                             "optim.batch_size=4", "train.log_every=1", "train.image_every=0",
+                                             "train.checkpoint_every=1000") for a in ("--set", s)]
+
+
+def rimr(args, capsys):
+    return run_main(main, args, capsys)
+
+
+def error_line(code, err):
+    """The one error line of a refused command (exit status 2)."""
+    assert code == 2, err
+    lines = [line for line in err.splitlines() if line.startswith("rimr: error: ")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def stage1_data(tmp_path_factory):
+    return write_radar_dataset(tmp_path_factory.mktemp("s1") / "data")
+
+
+@pytest.fixture(scope="module")
+def stage2_data(tmp_path_factory):
+    return write_box_dataset(tmp_path_factory.mktemp("s2") / "data")
+
+
+@pytest.fixture(scope="module")
+def runs(stage1_data, stage2_data, tmp_path_factory):
+    """A two-step run of each stage."""
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for stage, data, options in (("stage1", stage1_data, STAGE1), ("stage2", stage2_data, STAGE2)):
+        out[stage] = root / stage
+        main(["train", stage, "--data", str(data), "--out", str(out[stage]), "--max-steps", "2", *options])
+    return out
+
+
+def log_steps(run):
+    return [int(r["step"]) for r in csv.DictReader((run / "log.csv").open())]
+
+
+@pytest.mark.parametrize("stage", ["stage1", "stage2"])
+def test_an_existing_run_is_refused_without_resume_or_overwrite(stage, runs, stage1_data, stage2_data, tmp_path,
+                                                                capsys):
+    import shutil
+    run = tmp_path / "run"
+    shutil.copytree(runs[stage], run)
+    data, options = (stage1_data, STAGE1) if stage == "stage1" else (stage2_data, STAGE2)
+    train = ["train", stage, "--data", data, "--out", run, *options]
+    before = (run / "checkpoint.pt").read_bytes()
+    line = error_line(*rimr(train + ["--max-steps", 3], capsys)[::2])
+    assert f"{run}: holds a run (checkpoint.pt, log.csv, config.json" in line and "--resume" in line
+    assert (run / "checkpoint.pt").read_bytes() == before and log_steps(run) == [1, 2]  # untouched
+    assert "not both" in error_line(*rimr(train + ["--resume", "--overwrite"], capsys)[::2])
+    # --resume continues; a row logged after the checkpoint (a killed run) is dropped and redone
+    with (run / "log.csv").open("a") as f:
+        f.write("3" + ",0" * (len(next(csv.reader((run / "log.csv").open()))) - 1) + "\n")
+    code, out, err = rimr(train + ["--resume", "--max-steps", 4], capsys)
+    assert code == 0 and "done at step 4" in out, err
+    assert log_steps(run) == [1, 2, 3, 4] and load_checkpoint(run / "checkpoint.pt")["step"] == 4
+    # --overwrite starts afresh: a new log, step 1 again
+    code, out, err = rimr(train + ["--overwrite", "--max-steps", 1], capsys)
+    assert code == 0 and "done at step 1" in out, err
+    assert log_steps(run) == [1] and load_checkpoint(run / "checkpoint.pt")["step"] == 1
+
+
+@pytest.mark.parametrize("stage", ["stage1", "stage2"])
+def test_predicting_into_an_existing_folder(stage, runs, stage1_data, stage2_data, tmp_path, capsys):
+    data = stage1_data if stage == "stage1" else stage2_data
+    out = tmp_path / "pred"
+    out.mkdir()
+    (out / "mine.txt").write_text("keep")
+    args = ["predict", stage, "--checkpoint", runs[stage] / "checkpoint.pt", "--data", data, "--out", out]
+    extra = ["--workers", 0] if stage == "stage1" else []
+    line = error_line(*rimr(args + extra, capsys)[::2])
+    assert f"{out}: exists and is not empty; use --overwrite" in line and (out / "mine.txt").read_text() == "keep"
+    code, _, err = rimr(args + extra + ["--overwrite"], capsys)
+    assert code == 0, err
+    names = sorted(p.name for p in out.iterdir())
+    assert "mine.txt" not in names and names == (["manifest.json", "shard-00000.h5", "shard-00001.h5"]
+                                                 if stage == "stage1" else ["sample-000006.ply", "sample-000007.ply"])
+    assert not [p for p in tmp_path.iterdir() if p.name != "pred"]  # no temporary left beside it
+
+
+def test_evaluate_refuses_a_tolerance_that_is_not_positive(runs, stage1_data, tmp_path, capsys):
+    for tolerance in ("0", "-0.1", "nan"):
+        code, _, err = rimr(["evaluate", "stage1", "--checkpoint", runs["stage1"] / "checkpoint.pt", "--data",
+                             stage1_data, "--out", tmp_path / "ev", "--tolerance", tolerance, "--workers", 0], capsys)
+        assert f"--tolerance must be a positive number, got {float(tolerance)}" in error_line(code, err)
+        assert not (tmp_path / "ev").exists()
+
+
+def test_stage2_command_errors(runs, stage1_data, stage2_data, tmp_path, capsys):
+    ckpt1, ckpt2 = runs["stage1"] / "checkpoint.pt", runs["stage2"] / "checkpoint.pt"
+    train = ["train", "stage2", "--data", stage2_data, *STAGE2]
+    cases = [
+        (train + ["--out", tmp_path / "a", "--variant", "best"], "--variant 'best' unknown; variants: 3drimr, dpn"),
+        (train + ["--out", runs["stage2"], "--variant", "fold", "--resume"], "the run is variant '3drimr', not 'fold'"),
+        (["evaluate", "stage2", "--checkpoint", ckpt2, "--data", stage2_data, "--voxel-sizes", "0.1,-1"],
+         "--voxel-sizes: need positive sizes in metres, got '0.1,-1'"),
+        (["evaluate", "stage2", "--checkpoint", ckpt2, "--data", stage2_data, "--thresholds", "a"],
+         "--thresholds: expected comma-separated numbers in metres, got 'a'"),
+        (["evaluate", "stage2", "--checkpoint", ckpt2, ckpt1, "--data", stage2_data],
+         f"{ckpt1}: is a 'stage1' checkpoint, not 'stage2'"),
+        (["predict", "stage2", "--checkpoint", tmp_path / "none.pt", "--data", stage2_data, "--out", tmp_path / "p"],
+         f"{tmp_path / 'none.pt'}: checkpoint not found"),
+        (["predict", "stage2", "--checkpoint", ckpt2, "--data", tmp_path / "nothing", "--out", tmp_path / "p"],
+         f"{tmp_path / 'nothing'}: dataset folder not found"),
+        (["evaluate", "stage2", "--checkpoint", ckpt2, "--data", stage2_data, "--output-points", 0],
+         "--output-points must be >= 1, got 0"),
+    ]
+    for args, message in cases:
+        assert message in error_line(*rimr(args, capsys)[::2]), args
+    assert not (tmp_path / "a").exists() and not (tmp_path / "p").exists()
+
+
+def test_a_stage1_model_is_refused_on_data_of_another_rig(runs, tmp_path, capsys):
+    # the same cube size, another chirp: the old check (cube shape only) let this through
+    other = write_radar_dataset(tmp_path / "other", rig_overrides={"chirp": {"slope_hz_per_s": 30.0e12}})
+    ckpt = runs["stage1"] / "checkpoint.pt"
+    for args in (["predict", "stage1", "--checkpoint", ckpt, "--data", other, "--out", tmp_path / "p"],
+                 ["evaluate", "stage1", "--checkpoint", ckpt, "--data", other]):
+        line = error_line(*rimr(args, capsys)[::2])
+        assert f"{ckpt}: trained on rig '3drimr-2snap'" in line
+        assert "differs in 1 field(s) the model depends on: chirp.slope_hz_per_s 29982000000000.0 vs " \
+               "30000000000000.0" in line
+    from rimr.cli.reconstruct import reconstruct_sample
+    from rimr.simulator.errors import RimrError
+    with pytest.raises(RimrError, match="differs in 1 field"):
+        reconstruct_sample(ckpt, runs["stage2"] / "checkpoint.pt", other, 0)
+
+
+class _Payload:
+    """Unpickling this object would create the marker folder."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.makedirs, (str(self.marker),)
+
+
+def test_a_planted_pickle_payload_does_not_run(runs, stage2_data, tmp_path, capsys):
+    marker = tmp_path / "payload-ran"
+    ckpt = torch.load(runs["stage2"] / "checkpoint.pt", weights_only=True)
+    ckpt["extra"] = _Payload(marker)  # a well-formed checkpoint with one crafted object in it
+    evil = tmp_path / "evil.pt"
+    torch.save(ckpt, evil)
+    for args in (["predict", "stage2", "--checkpoint", evil, "--data", stage2_data, "--out", tmp_path / "p"],
+                 ["evaluate", "stage2", "--checkpoint", evil, "--data", stage2_data],
+                 ["train", "stage2", "--data", stage2_data, "--out", tmp_path, "--resume"]):
+        if args[0] == "train":
+            evil.rename(tmp_path / "checkpoint.pt")
+        line = error_line(*rimr(args, capsys)[::2])
+        assert "holds os.makedirs, not only tensors and plain data; refused without running it" in line, line
+    assert not marker.exists()
+    # the same file is what an unsafe load would have run
+    torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert marker.is_dir()
