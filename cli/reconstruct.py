@@ -12,8 +12,8 @@ from pathlib import Path
 
 import click
 import numpy as np
-
 import torch
+from matplotlib.figure import Figure
 
 from rimr.dataset.captures import CAPTURES_FILE, import_captures
 from rimr.dataset.processing import radar_cube
@@ -86,13 +86,9 @@ def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, previ
 
 
 def _preview(result: dict, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     depth = result["depth"]
     views = len(depth)
-    fig = plt.figure(figsize=(3.0 * max(views, 2), 6.4))
+    fig = Figure(figsize=(3.0 * max(views, 2), 6.4))
     for v in range(views):
         ax = fig.add_subplot(2, max(views, 2), v + 1)
         ax.imshow(np.where(depth[v] > 0, depth[v], np.nan), cmap="viridis_r")
@@ -112,4 +108,3 @@ def _preview(result: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_file(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)

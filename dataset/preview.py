@@ -5,11 +5,15 @@ import json
 from collections import Counter
 from pathlib import Path
 
+import h5py
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
 
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file
 
+from . import processing
 from .backproject import depth_to_points
 from .shards import open_dataset, read_manifest
 
@@ -25,8 +29,6 @@ def _size(n: float) -> str:
 def describe(root: str | Path, verify: str = "checksum") -> str:
     """A multi-line summary of a dataset folder after validating it (RimrError on a missing or
     corrupt shard, a checksum or schema mismatch, or an incomplete dataset)."""
-    import h5py
-
     root = Path(root)
     manifest = read_manifest(root)
     ds = open_dataset(root, verify=verify, allow_partial=True)
@@ -113,13 +115,6 @@ def _box_corners_xy(box: np.ndarray) -> np.ndarray:
 def preview(root: str | Path, index: int, out: str | Path) -> Path:
     """Write one PNG for sample `index`: rig layout from above, per view the radar cube (front and
     top max projections, dB) and the depth image, the GT cloud and the back-projected depth union."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from . import processing
-
     ds = open_dataset(root, verify="quick", allow_partial=True)
     if not 0 <= index < len(ds):
         raise RimrError(f"{root}: --sample {index} out of range 0..{len(ds) - 1}")
@@ -134,7 +129,7 @@ def preview(root: str | Path, index: int, out: str | Path) -> Path:
     k_mat = ds.static("camera/intrinsics") if ds.has("camera/intrinsics") else rig.camera.intrinsics
 
     ncols = 3
-    fig = plt.figure(figsize=(17, 4.2 * (n_views + 1)), constrained_layout=True)
+    fig = Figure(figsize=(17, 4.2 * (n_views + 1)), layout="constrained")
     grid = fig.add_gridspec(n_views + 1, ncols)
     title = f"{Path(root).name}  sample {index}"
     if "object/mesh" in d:
@@ -149,7 +144,7 @@ def preview(root: str | Path, index: int, out: str | Path) -> Path:
     if "object/box" in d:
         corners = _box_corners_xy(d["object/box"])
         ax.plot(corners[:, 0], corners[:, 1], "k-", lw=1.5, label="object box")
-    colors = plt.cm.tab10(np.arange(n_views) % 10)
+    colors = colormaps["tab10"](np.arange(n_views) % 10)
     for v, pose in enumerate(poses):
         eye, fwd = pose[:3, 3], pose[:3, 2]
         ax.plot(eye[0], eye[1], "^", color=colors[v], ms=10)
@@ -234,5 +229,4 @@ def preview(root: str | Path, index: int, out: str | Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_file(out) as tmp:
         fig.savefig(tmp, dpi=80, format="png")
-    plt.close(fig)
     return out

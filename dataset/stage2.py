@@ -4,7 +4,8 @@ One item per sample. Each view's depth image (ground truth from a generated data
 predictions from a prediction folder in the same shard format) is back-projected with the camera
 intrinsics and that view's sensor-to-world pose, the views are unioned in the world frame, and the
 union is resampled to `n_points` (farthest-point or random, seeded). Both clouds are shifted by the
-same `center` (the object box centre by default), so the metric scale is kept.
+same `center` (by default the mean of the coarse cloud, so no ground truth enters the input, as at
+inference on real captures), so the metric scale is kept.
 """
 from __future__ import annotations
 
@@ -112,8 +113,9 @@ class Stage2Dataset(Dataset):
     "num_coarse": int (back-projected points before resampling)}; clouds are world minus center.
 
     root: a generated dataset (GT depth) or a Stage-1 prediction folder (predicted depth).
-    split: "train", "test" or None/"all". sampling: "fps" or "random". center: "box" (object box
-    centre) or "coarse" (mean of the coarse cloud, for when the object position is unknown).
+    split: "train", "test" or None/"all". sampling: "fps" or "random". center: "coarse" (the mean of
+    the coarse cloud: the object position stays unknown, as at inference) or "box" (the true object box
+    centre, which leaks the object's position into the input).
     gt_points: resample the GT cloud to this many points (random, seeded), or None to keep all.
     Call `set_epoch(e)` to draw fresh random subsets each epoch; items are reproducible from
     (seed, index, epoch).
@@ -124,7 +126,7 @@ class Stage2Dataset(Dataset):
     """
 
     def __init__(self, root: str | Path, split: str | None = "train", n_points: int = 1024,
-                 sampling: str = "fps", seed: int = 0, center: str = "box", gt_points: int | None = None,
+                 sampling: str = "fps", seed: int = 0, center: str = "coarse", gt_points: int | None = None,
                  verify: str = "quick", min_depth_m: float = 0.0, augment: bool = False):
         if center not in ("box", "coarse"):
             raise RimrError(f"stage2: center must be 'box' or 'coarse', got {center!r}")

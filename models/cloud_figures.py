@@ -9,13 +9,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from rimr.simulator.files import atomic_file  # noqa: E402
+from rimr.simulator.files import atomic_file
 
 VIEWS = ("3d", "front", "left", "top")
 _AXES = {"front": (1, 2), "left": (0, 2), "top": (0, 1)}
@@ -32,7 +30,7 @@ def _limits(clouds: list[np.ndarray]) -> tuple[np.ndarray, float]:
 def _figure(rows: list[dict[str, np.ndarray]], titles, point_size: float, dpi: int):
     keys = ("input", "output", "gt")
     nrows = len(rows) * len(VIEWS)
-    fig = plt.figure(figsize=(3 * 2.4, nrows * 2.0), dpi=dpi)
+    fig = Figure(figsize=(3 * 2.4, nrows * 2.0), dpi=dpi)
     for s, sample in enumerate(rows):
         clouds = [np.asarray(sample[k], dtype=np.float32).reshape(-1, 3) for k in keys]
         centre, half = _limits(clouds)
@@ -70,11 +68,9 @@ def _figure(rows: list[dict[str, np.ndarray]], titles, point_size: float, dpi: i
 def render_cloud_rows(rows: list[dict[str, np.ndarray]], titles=TITLES, point_size: float = 1.5,
                       dpi: int = 80) -> np.ndarray:
     """The figure of `plot_cloud_rows` as an RGB uint8 image [H, W, 3]."""
-    fig = _figure(rows, titles, point_size, dpi)
-    fig.canvas.draw()
-    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    plt.close(fig)
-    return image
+    canvas = FigureCanvasAgg(_figure(rows, titles, point_size, dpi))
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def plot_cloud_rows(rows: list[dict[str, np.ndarray]], path: str | Path, titles=TITLES,
@@ -85,5 +81,4 @@ def plot_cloud_rows(rows: list[dict[str, np.ndarray]], path: str | Path, titles=
     fig = _figure(rows, titles, point_size, dpi)
     with atomic_file(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
     return path

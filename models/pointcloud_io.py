@@ -1,13 +1,14 @@
 """Point clouds as PLY files (binary little-endian, float32 x y z), readable by MeshLab and Open3D.
 
-Only the subset of PLY we write is read back: one `vertex` element with float x, y, z first and
-optionally uchar red, green, blue; other files raise RimrError naming the file and the problem.
+`write_ply` writes one `vertex` element (float x, y, z, optionally uchar red, green, blue);
+`read_ply` reads the vertices of any PLY file through trimesh.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_bytes
@@ -44,51 +45,27 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
     return write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + rec.tobytes())
 
 
-_TYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",
-          "uchar": "u1", "uint8": "u1", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
-          "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2", "char": "i1", "int8": "i1"}
-
-
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read a binary little-endian PLY with one vertex element -> (points [N, 3] float32, colors [N, 3] | None)."""
+    """The vertices of a PLY file -> (points [N, 3] float32, colors [N, 3] uint8 or None).
+
+    Read with trimesh, so ASCII and binary files, any vertex property types and meshes (faces are
+    ignored) are accepted; a file that is not a readable PLY is a RimrError naming it."""
     path = Path(path)
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise RimrError(f"{path}: not a PLY file (no 'ply' magic)")
-        fields, count, fmt, element = [], None, None, None
-        while True:
-            line = f.readline()
-            if not line:
-                raise RimrError(f"{path}: PLY header has no end_header")
-            words = line.decode("ascii", "replace").split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "element":
-                element = words[1]
-                if element == "vertex":
-                    count = int(words[2])
-                elif count is not None:
-                    raise RimrError(f"{path}: only a vertex element is supported, found '{element}'")
-            elif words[0] == "property" and element == "vertex":
-                if words[1] == "list" or words[1] not in _TYPES:
-                    raise RimrError(f"{path}: unsupported vertex property '{' '.join(words[1:])}'")
-                fields.append((words[2], _TYPES[words[1]]))
-            elif words[0] == "end_header":
-                break
-        if fmt != "binary_little_endian":
-            raise RimrError(f"{path}: format '{fmt}' is not supported (binary_little_endian only)")
-        names = [n for n, _ in fields]
-        if count is None or names[:3] != ["x", "y", "z"]:
-            raise RimrError(f"{path}: needs a vertex element with x, y, z first, got {names}")
-        dtype = np.dtype(fields)
-        data = f.read(dtype.itemsize * count)
-    if len(data) != dtype.itemsize * count:
-        raise RimrError(f"{path}: truncated, {len(data)} bytes of vertex data for {count} vertices")
-    rec = np.frombuffer(data, dtype=dtype, count=count)
-    pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
+    if not path.is_file():
+        raise RimrError(f"{path}: PLY file not found")
+    try:
+        geometry = trimesh.load(path, file_type="ply", process=False)
+    except Exception as exc:  # trimesh raises ValueError, KeyError, IndexError ... for damaged files
+        raise RimrError(f"{path}: not a readable PLY file ({type(exc).__name__}: {exc})") from None
+    if isinstance(geometry, trimesh.Scene):  # what trimesh returns for a file without vertices
+        if not geometry.is_empty:
+            raise RimrError(f"{path}: holds several geometries; expected one point cloud or mesh")
+        return np.zeros((0, 3), np.float32), None
+    points = np.asarray(geometry.vertices, np.float32)
     colors = None
-    if all(n in names for n in ("red", "green", "blue")):
-        colors = np.stack([rec["red"], rec["green"], rec["blue"]], axis=1).astype(np.uint8)
-    return pts, colors
+    if isinstance(geometry, trimesh.PointCloud):
+        if len(geometry.colors):
+            colors = np.asarray(geometry.colors)[:, :3].astype(np.uint8)
+    elif geometry.visual.kind == "vertex":
+        colors = np.asarray(geometry.visual.vertex_colors)[:, :3].astype(np.uint8)
+    return points, colors

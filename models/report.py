@@ -12,7 +12,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
 
+from rimr.dataset.processing import azimuth_sines, radar_cube, range_axis_m
+from rimr.dataset.shards import open_dataset
 from rimr.simulator.files import atomic_file, write_text
 
 #: the paper's Table I (its own data)
@@ -82,13 +85,6 @@ def table_ii(metrics: dict, experiment: str, voxel_m: str, threshold_m: str) -> 
 def stage1_figure(data: Path, pred: Path, path: Path, max_columns: int = 4, split: str = "test") -> Path | None:
     """Radar input (top view: azimuth x range, max over elevation) | Stage-1 output | ground truth, one
     column per test view, like the paper's Fig. of Stage 1 results."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from rimr.dataset.processing import azimuth_sines, radar_cube, range_axis_m
-    from rimr.dataset.shards import open_dataset
-
     ds, pr = open_dataset(data, verify="quick"), open_dataset(pred, verify="quick")
     idx = ds.indices(split) if ds.split is not None else np.arange(len(ds))
     if len(idx) == 0:
@@ -105,7 +101,8 @@ def stage1_figure(data: Path, pred: Path, path: Path, max_columns: int = 4, spli
                 break
         if len(cols) >= max_columns:
             break
-    fig, axes = plt.subplots(3, len(cols), figsize=(3.2 * len(cols), 8.4), squeeze=False)
+    fig = Figure(figsize=(3.2 * len(cols), 8.4))
+    axes = fig.subplots(3, len(cols), squeeze=False)
     for c, (i, v) in enumerate(cols):
         x = ds.read(i, ["radar/if"], view=v)["radar/if"]
         cube = radar_cube(x, rig)  # Az El R
@@ -130,7 +127,6 @@ def stage1_figure(data: Path, pred: Path, path: Path, max_columns: int = 4, spli
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_file(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
     return path
 
 

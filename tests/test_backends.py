@@ -11,17 +11,13 @@ from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import yaw_pose
 from rimr.simulator.scene.scene import Scene, SceneObject, box_part, make_ground
 
-CARS = Path("/work/shared/meshes/cars")
+CARS = Path(__file__).resolve().parents[1] / "assets" / "cars"
 
 
 def _scene() -> Scene:
-    """A third-party car on the ground when the shared meshes are here, else boxes on the ground."""
-    if (CARS / "SUV.glb").is_file():
-        from rimr.simulator.scene.meshio import load_mesh
-        car = SceneObject.from_asset(load_mesh(CARS / "SUV.glb"), 0, yaw_pose(0.4))
-    else:
-        car = SceneObject(0, "boxes", (box_part("a", (4, 1.8, 1.2), "metal", (0, 0, 0.8)),
-                                       box_part("b", (0.6, 0.3, 0.6), "rubber", (1.2, 0.9, 0.3))), yaw_pose(0.4))
+    """The project's SUV (multi-part, curved, open seams) on the ground."""
+    from rimr.simulator.scene.meshio import load_mesh
+    car = SceneObject.from_asset(load_mesh(CARS / "suv.glb"), 0, yaw_pose(0.4))
     return Scene((car, make_ground(1000, "asphalt", (20, 20))))
 
 

@@ -174,8 +174,15 @@ def test_numpy_and_torch_agree():
     cart_np, cart_t = P.cartesian_cube(cube_np, rig), T.cartesian_cube(torch.from_numpy(cube_np), rig)
     assert tuple(cart_t.shape) == cart_np.shape == (2, 1, 64, 64, 256)
     np.testing.assert_allclose(cart_t.numpy(), cart_np, atol=1e-5 * cart_np.max())
-    for name in ("azimuth_sines", "elevation_sines", "range_axis_m"):
-        np.testing.assert_allclose(getattr(T, name)(rig).numpy(), getattr(P, name)(rig), rtol=1e-6)
+    # the torch axes: float32 on the asked device, with the known bins (test_cube_axes_and_peak_level)
+    f_c = 60e9 + 29.982e12 * 255 / (2 * 2.047e6)
+    step = 1 / 32 * 60e9 / f_c
+    u, v, r = (f(rig, device="cpu") for f in (T.azimuth_sines, T.elevation_sines, T.range_axis_m))
+    assert all(a.dtype == torch.float32 and a.device.type == "cpu" for a in (u, v, r))
+    assert u.shape == v.shape == (64,) and r.shape == (256,)
+    np.testing.assert_allclose(u.numpy(), (np.arange(64) - 32) * step, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(v.numpy(), (np.arange(64) - 32) * step, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(r.numpy(), np.arange(256) * rig.chirp.range_resolution_m, rtol=1e-6)
     # point extraction: the same detections (a cell right at the threshold may flip in float32)
     c = cube_np[0, 0]
     for kwargs in ({"threshold_db": 20.0}, {"pfa": 1e-4}):

@@ -158,7 +158,16 @@ def test_inspect_and_preview(assets, tmp_path, capsys):
     png = tmp_path / "p.png"
     code, text, err = run_cli(["preview", out, "--sample", 0, "--out", png], capsys)
     assert code == 0, err
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
+    # the page: 17 x 4.2 (views + 1) inches at 80 dpi, a row per view of three panels (cube front, cube top,
+    # depth), each drawn in colour (magma, turbo); a blank or missing panel has no saturated pixels
+    from PIL import Image
+    image = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    assert image.shape == (1680, 1360, 3)
+    h, w = image.shape[0] // 5, image.shape[1] // 3
+    for row in range(1, 5):
+        for col in range(3):
+            panel = image[row * h:(row + 1) * h, col * w:(col + 1) * w]
+            assert np.count_nonzero(panel.max(-1) - panel.min(-1) > 60) > 2000, (row, col)
     code, _, err = run_cli(["preview", out, "--sample", 5, "--out", png], capsys)
     assert code == 2 and "out of range" in err
 

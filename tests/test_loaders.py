@@ -7,8 +7,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from rimr.dataset import processing
-from rimr.dataset.shards import open_dataset, write_manifest, write_shard
-from rimr.dataset.stage1 import Stage1Dataset, normalize_cube
+from rimr.dataset.shards import open_dataset
+from rimr.dataset.stage1 import Stage1Dataset
 from rimr.dataset.stage2 import Stage2Dataset, farthest_point_sample, item_rng, resample
 from rimr.simulator.errors import RimrError
 from rimr.dataset.generate import build_config, plan_run, run_plan
@@ -34,9 +34,13 @@ def test_stage1_items_cube_from_if_matches_processing(data):
     assert item["sensor_to_world"].shape == (4, 4) and item["box"].shape == (7,)
     assert item["view"] == 2 and item["index"] == int(ds.data.indices("train")[0])
     assert float(item["cube"].max()) == pytest.approx(1.0) and float(item["cube"].min()) >= 0.0
+    # the item is the view's magnitude cube divided by its own peak (written out here, not with the
+    # loader's normalize_cube)
     raw = ds.data.read(item["index"], ["radar/if"], view=2)["radar/if"]
-    expected = normalize_cube(processing.radar_cube(raw, ds.rig))
-    np.testing.assert_allclose(item["cube"].numpy(), expected, rtol=1e-6, atol=1e-7)
+    cube = processing.radar_cube(raw, ds.rig).astype(np.float64)
+    np.testing.assert_allclose(item["cube"].numpy(), cube / cube.max(), rtol=1e-6, atol=1e-7)
+    assert np.unravel_index(np.argmax(item["cube"].numpy()), cube.shape) == np.unravel_index(np.argmax(cube),
+                                                                                             cube.shape)
     assert len(Stage1Dataset(data, split="test")) == 4 and len(Stage1Dataset(data, split=None)) == 8
 
 
@@ -81,7 +85,8 @@ def test_stage1_cubes_made_on_the_device_match_the_loaders(data):
 
 
 def test_stage2_items_are_centred_and_inside_the_box(data):
-    ds = Stage2Dataset(data, split=None, n_points=256, sampling="fps", seed=3)
+    coarse_centred = Stage2Dataset(data, split=None, n_points=256, sampling="fps", seed=3)[0]
+    ds = Stage2Dataset(data, split=None, n_points=256, sampling="fps", seed=3, center="box")
     assert len(ds) == 2
     item = ds[0]
     assert item["coarse"].shape == (256, 3) and item["gt"].shape == (512, 3) and item["center"].shape == (3,)
@@ -94,36 +99,48 @@ def test_stage2_items_are_centred_and_inside_the_box(data):
         local = cloud @ rot.T
         assert np.all(np.abs(local) <= box[3:6] / 2 + 0.01)
     assert item["num_coarse"] > 256
-    again = Stage2Dataset(data, split=None, n_points=256, sampling="fps", seed=3)[0]
+    # by default the clouds are centred on the coarse cloud's mean: the box centre never enters the input
+    union_mean = coarse_centred["center"].numpy()
+    assert not np.allclose(union_mean, box[:3], atol=1e-3)
+    np.testing.assert_allclose(coarse_centred["gt"].numpy() + union_mean, item["gt"].numpy() + box[:3], atol=1e-5)
+    again = Stage2Dataset(data, split=None, n_points=256, sampling="fps", seed=3, center="box")[0]
     assert torch.equal(again["coarse"], item["coarse"])
     ds.set_epoch(1)
     assert not torch.equal(ds[0]["coarse"], item["coarse"])
-    batches = list(DataLoader(Stage2Dataset(data, split=None, n_points=256, seed=3), batch_size=1, num_workers=2))
+    batches = list(DataLoader(Stage2Dataset(data, split=None, n_points=256, seed=3, center="box"), batch_size=1,
+                              num_workers=2))
     assert torch.equal(batches[0]["coarse"][0], item["coarse"])
 
 
 def test_stage2_reads_a_prediction_folder(data, tmp_path):
-    """A Stage-1 prediction folder: same shards with camera/depth replaced and no radar group."""
+    """A Stage-1 prediction folder (dataset/predictions.py): the source's shards and split with
+    camera/depth replaced, the object and pose groups copied, no radar group."""
+    from rimr.dataset.predictions import write_depth_predictions
     src = open_dataset(data)
-    entries = []
-    for j, path in enumerate(src.shard_files):
-        import h5py
-        arrays = {}
-        with h5py.File(path, "r") as f:
-            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-            f.visititems(lambda name, obj: arrays.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
-        arrays = {k: (v.astype(object) if v.dtype.kind == "O" else v) for k, v in arrays.items() if not k.startswith("radar")}
-        arrays["camera/depth"] = arrays["camera/depth"].copy()
-        arrays["camera/depth"][:, 1:] = 0.0  # the "prediction" keeps only view 0
-        name = f"shard-{j:05d}.h5"
-        entries.append({"file": name, "num_samples": 1, "sha256": write_shard(tmp_path / name, arrays, attrs)})
-    write_manifest(tmp_path, entries, config_hash="pred", split=src.manifest["split"])
-    pred = Stage2Dataset(tmp_path, split="test", n_points=128, sampling="random")
+
+    def only_view_0(s):  # the "prediction": the true depth of view 0, nothing in the others
+        depth = np.array([src.read(i, ["camera/depth"])["camera/depth"] for i in range(len(src))
+                          if src.locate(i)[0] == s])
+        depth[:, 1:] = 0.0
+        return depth
+
+    out = tmp_path / "pred"
+    out.mkdir()
+    entries = write_depth_predictions(src, out, only_view_0, {"checkpoint": "c.pt", "step": 7, "config": {}})
+    assert [e["file"] for e in entries] == [p.name for p in src.shard_files]
+    pred_ds = open_dataset(out)
+    assert list(pred_ds.split) == list(src.split) and not pred_ds.has("radar/if") and not pred_ds.has("radar/cube")
+    for key in ("object/points", "object/box", "pose/sensor_to_world", "camera/intrinsics"):
+        a, b = (d.read(1, [key])[key] for d in (pred_ds, src))
+        assert np.array_equal(a, b), key
+    assert pred_ds.manifest["config_hash"] == src.manifest["config_hash"] + "+stage1-step7"
+    assert pred_ds.attr_json("stage1_prediction")["checkpoint"] == "c.pt"
+    pred = Stage2Dataset(out, split="test", n_points=128, sampling="random")
     full = Stage2Dataset(data, split="test", n_points=128, sampling="random")
     depth0 = src.read(int(pred.indices[0]), ["camera/depth"])["camera/depth"][0]
     assert pred[0]["num_coarse"] == int((depth0 > 0).sum()) < full[0]["num_coarse"]
     with pytest.raises(RimrError, match="Stage 1 needs radar IF"):
-        Stage1Dataset(tmp_path)
+        Stage1Dataset(out)
 
 
 def test_farthest_point_sampling_and_resampling():

@@ -9,9 +9,7 @@ from rimr.simulator.errors import RimrError
 from rimr.simulator.scene.materials import fresnel_reflectance, get_material, material_names
 from rimr.simulator.scene.meshio import assign_material, axes_rotation, list_meshes, load_mesh, read_sidecar
 
-CARS = Path("/work/shared/meshes/cars")
-needs_cars = pytest.mark.skipif(not (CARS / "meshes.toml").is_file(),
-                                reason=f"third-party car meshes not present at {CARS}")
+CARS = Path(__file__).resolve().parents[1] / "assets" / "cars"
 
 
 def _file_car(tmp_path, name="car.obj"):
@@ -101,26 +99,39 @@ def test_bad_files_name_the_file(tmp_path):
         read_sidecar(tmp_path)
 
 
-@needs_cars
-def test_third_party_cars_load_with_their_sidecar():
+def test_shipped_cars_load_with_their_sidecar():
     files = list_meshes(CARS)
-    assert len(files) == 8
+    assert sorted(f.name for f in files) == sorted(f.name for f in CARS.glob("*.glb")) and len(files) == 8
     for path in files:
         asset = load_mesh(path)
         length, width, height = asset.extents_m
-        assert 2.5 <= length <= 7.0 and width < length and 1.0 < height < 2.2, path.name
+        assert 3.5 <= length <= 6.5 and 1.6 < width < length and 1.0 < height < 2.2, path.name
         assert abs(asset.bounds_m[0, 2]) < 1e-9
-        assert len(asset.parts) >= 2  # multi-part, open seams (no part is watertight)
-    with pytest.raises(RimrError, match=r"NormalCar1.glb: 422.1 m long for a sedan.*scale_to_m = 0.01 \(cm\)"):
-        load_mesh(CARS / "NormalCar1.glb", scale_to_m=1.0)
+        assert {p.material for p in asset.parts} == {"metal", "glass", "rubber"}  # by part-name prefix
 
 
-@needs_cars
+def test_a_car_in_centimetres_is_refused_with_the_scale_hint(tmp_path):
+    """A car mesh stored in cm (as many downloaded models are): its sidecar's scale_to_m makes it a car;
+    without the scale it is 400 m long and the message says what is missing."""
+    from rimr.simulator.scene.cars import glb_bytes, make_car
+    scene = make_car("sedan", seed=0)
+    length = scene.metadata["rimr_car"]["length_m"]
+    for geometry in scene.geometry.values():  # the parts sit at identity transforms
+        geometry.apply_scale(100.0)
+    (tmp_path / "car_cm.glb").write_bytes(glb_bytes(scene))
+    (tmp_path / "meshes.toml").write_text('[car_cm]\nfile = "car_cm.glb"\ncategory = "sedan"\nscale_to_m = 0.01\n'
+                                          'up = "z"\nforward = "x"\n')
+    asset = load_mesh(tmp_path / "car_cm.glb")
+    assert asset.extents_m[0] == pytest.approx(length, rel=1e-6)
+    with pytest.raises(RimrError, match=rf"car_cm.glb: {100 * length:.1f} m long for a sedan .*scale_to_m = 0.01 \(cm\)"):
+        load_mesh(tmp_path / "car_cm.glb", scale_to_m=1.0)
+
+
 def test_car_front_points_along_x():
-    asset = load_mesh(CARS / "NormalCar1.glb")
-    front = [p for p in asset.parts if "FrontRightWheel" in p.name][0]
-    centre = front.vertices.mean(axis=0)
-    assert centre[0] > 0.8 and centre[1] < -0.5  # front wheels at +x, right side at -y (y left)
+    asset = load_mesh(CARS / "sedan.glb")
+    centre = {p.name: p.vertices.mean(axis=0) for p in asset.parts}
+    assert centre["wheel_fl"][0] > 0.8 and centre["wheel_fl"][1] > 0.5  # front left: +x, +y (y left)
+    assert centre["wheel_rr"][0] < -0.8 and centre["wheel_rr"][1] < -0.5
 
 
 def test_fresnel_known_values_and_registry():

@@ -36,10 +36,32 @@ def test_reproduce_smoke_end_to_end(smoke_run):
         assert label in report
     figures = re.findall(r"!\[[^]]*\]\(([^)]+)\)", report)
     assert any("stage1.png" in f for f in figures) and len(figures) >= 2
+    from PIL import Image
     for f in figures:
-        assert (out / f).stat().st_size > 10_000
+        image = np.asarray(Image.open(out / f).convert("RGB")).astype(int)
+        # stage1.png: 4 columns of 3.2 x 8.4 in at 90 dpi; a cloud figure: 7.2 x 8 in at 80 dpi
+        assert image.shape == ((756, 1152, 3) if f.endswith("stage1.png") else (640, 576, 3)), f
+        assert np.count_nonzero(image.max(-1) - image.min(-1) > 60) > 1000, f  # coloured plots, not blank
     metrics = json.loads((out / "eval2" / "metrics.json").read_text())
     assert {"3drimr", "dpn", "cln", "fold", "coarse_input"} <= set(metrics)
+    # what the plan made: 8 cars x 2 orientations, half of them for testing, 4 views each
+    from rimr.dataset.shards import open_dataset
+    data = open_dataset(out / "data")
+    assert len(data) == 16 and list(data.split).count("test") == 8
+    eval1 = json.loads((out / "eval1" / "metrics.json").read_text())
+    assert f"Test views: {eval1['count']}." in report and 0 < eval1["count"] <= 16  # eval_max_views
+    assert metrics["coarse_input"]["count"] == 8 and metrics["3drimr"]["output_points"] == 256
+    # the report's Table II is the metrics file, and the coarse input's Chamfer, recomputed here from
+    # the prediction folder's test items, is the one evaluate wrote
+    c = metrics["coarse_input"]
+    assert (f"| coarse input (union of 4 views) | {c['chamfer_m']['mean']:.4f} | {c['chamfer_m']['std']:.4f} | "
+            f"{c['iou']['0.1']:.4f} |") in report
+    from rimr.dataset.stage2 import Stage2Dataset
+    chamfer = []
+    for item in Stage2Dataset(out / "pred1", split="test", n_points=256, sampling="fps", seed=0):
+        d = torch.cdist(item["coarse"].double(), item["gt"].double())
+        chamfer.append(float(d.min(1).values.mean() + d.min(0).values.mean()))
+    assert c["chamfer_m"]["mean"] == pytest.approx(np.mean(chamfer), rel=1e-5)
     state = json.loads((out / "steps.json").read_text())
     assert all(s.get("finished") for s in state.values())
 

@@ -97,17 +97,30 @@ def test_variant_registry_and_config_checks():
         tiny_config("fold", "task.fold_grid=0")
 
 
+def brute_chamfer(a, b):
+    """Mean nearest-neighbour distance a->b plus b->a per cloud, from the full distance matrix."""
+    d = torch.cdist(a.double(), b.double())  # B n m
+    return d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)
+
+
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_one_training_step_per_variant(tmp_path, variant):
-    tr = Trainer(tiny_config(variant), tiny_data(), tmp_path, Stage2Task)
+    cfg = tiny_config(variant)
+    tr = Trainer(cfg, tiny_data(), tmp_path, Stage2Task)
     before = {k: params(v) for k, v in tr.bare.items()}
-    losses = tr.fit(max_steps=1)
+    data = tiny_data()
+    batch = {k: torch.stack([data[i][k] for i in range(4)]) for k in ("coarse", "gt")}
+    with torch.no_grad():  # G before the step, in training mode as the step sees it
+        tr.bare["G"].train()
+        expected = cfg.task.chamfer_weight * brute_chamfer(tr.bare["G"](batch["coarse"])["points"], batch["gt"])
+    losses = tr.train_step(batch)
     assert all(np.isfinite(v) for v in losses.values())
     v = VARIANTS[variant]
     assert ("G_gan" in losses) == v.adversarial and ("D_total" in losses) == v.adversarial
     assert ("G_iou" in losses) == v.iou_loss
     assert ("G_chamfer_coarse" in losses) == (v.decoder == "folding")
-    assert losses["G_chamfer"] > 0
+    # the logged term is the weighted Chamfer distance of the batch's predictions
+    assert losses["G_chamfer"] == pytest.approx(float(expected.mean()), rel=1e-5)
     for name, net in tr.bare.items():
         assert not torch.equal(before[name], params(net)), f"{name} did not change"
     assert set(tr.bare) == ({"G", "D"} if v.adversarial else {"G"})
@@ -152,8 +165,7 @@ def test_synthetic_items_are_deterministic_and_shaped():
     assert not torch.equal(tiny_data()[4]["gt"], a["gt"])
 
 
-def test_ply_round_trip_and_independent_reader(tmp_path):
-    import trimesh
+def test_ply_round_trip_and_the_written_bytes(tmp_path):
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(123, 3)).astype(np.float32)
     cols = rng.integers(0, 256, size=(123, 3)).astype(np.uint8)
@@ -162,26 +174,48 @@ def test_ply_round_trip_and_independent_reader(tmp_path):
     assert np.array_equal(got, pts) and np.array_equal(got_cols, cols)
     got, none = read_ply(write_ply(tmp_path / "d.ply", pts))
     assert np.array_equal(got, pts) and none is None
-    cloud = trimesh.load(tmp_path / "d.ply")  # another PLY reader agrees on the bytes
-    assert np.allclose(np.asarray(cloud.vertices), pts)
-    header = (tmp_path / "c.ply").read_bytes()[:200]
-    assert header.startswith(b"ply\nformat binary_little_endian 1.0\n")
+    # the bytes, parsed by hand: the header MeshLab and Open3D expect, then x y z r g b records
+    data = path.read_bytes()
+    header, body = data.split(b"end_header\n", 1)
+    assert header.decode().splitlines() == ["ply", "format binary_little_endian 1.0", "comment rimr test",
+                                            "element vertex 123", "property float x", "property float y",
+                                            "property float z", "property uchar red", "property uchar green",
+                                            "property uchar blue"]
+    rec = np.frombuffer(body, dtype=[("p", "<f4", 3), ("c", "u1", 3)])
+    assert np.array_equal(rec["p"], pts) and np.array_equal(rec["c"], cols)
+
+
+def test_ply_reader_takes_what_other_programs_write(tmp_path):
+    ascii_cloud = tmp_path / "ascii.ply"
+    ascii_cloud.write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
+                           "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+                           "end_header\n1.5 2 3 10 20 30\n-4 5 6.25 40 50 60\n")
+    pts, cols = read_ply(ascii_cloud)
+    assert np.array_equal(pts, [[1.5, 2, 3], [-4, 5, 6.25]]) and np.array_equal(cols, [[10, 20, 30], [40, 50, 60]])
+    mesh = tmp_path / "mesh.ply"
+    mesh.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                    "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    pts, cols = read_ply(mesh)
+    assert np.array_equal(pts, [[0, 0, 0], [1, 0, 0], [0, 1, 0]]) and cols is None
 
 
 def test_ply_reader_rejects_bad_files(tmp_path):
     bad = tmp_path / "bad.ply"
     bad.write_bytes(b"not a ply")
-    with pytest.raises(RimrError, match="not a PLY"):
+    with pytest.raises(RimrError, match=r"bad.ply: not a readable PLY file"):
         read_ply(bad)
     good = write_ply(tmp_path / "t.ply", np.zeros((10, 3)))
     bad.write_bytes(good.read_bytes()[:-7])
-    with pytest.raises(RimrError, match="truncated"):
+    with pytest.raises(RimrError, match=r"bad.ply: not a readable PLY file \(ValueError: PLY is unexpected length"):
         read_ply(bad)
+    with pytest.raises(RimrError, match=r"missing.ply: PLY file not found"):
+        read_ply(tmp_path / "missing.ply")
 
 
 def test_stage2_dataset_coarse_cloud_lies_on_the_box(tmp_path):
     from rimr.dataset.stage2 import Stage2Dataset
-    ds = Stage2Dataset(write_box_dataset(tmp_path / "d"), split="train", n_points=128, seed=0)
+    ds = Stage2Dataset(write_box_dataset(tmp_path / "d"), split="train", n_points=128, seed=0, center="box")
     item = ds[0]
     assert item["coarse"].shape == (128, 3) and item["gt"].shape == (200, 3)
     # the union of the four views back-projects onto the box surface: distance of each coarse point to
@@ -261,8 +295,19 @@ def test_cli_train_predict_evaluate_end_to_end(tmp_path):
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     for name in ("3drimr", "fold", "coarse_input"):
         m = metrics[name]
-        assert m["count"] == 2 and m["chamfer_m"]["mean"] > 0 and "std" in m["chamfer_m"]
+        assert m["count"] == 2 and "std" in m["chamfer_m"]
         assert set(m["iou"]) == {"0.05", "0.1", "0.2"} and set(m["fscore"]) == {"0.02", "0.05", "0.1"}
+    # the numbers, recomputed here: the 3drimr row from the PLY files `predict` wrote for the same
+    # checkpoint and split, the coarse input from the items the evaluation read
+    per_sample = [float(brute_chamfer(torch.from_numpy(read_ply(p)[0])[None],
+                                      torch.from_numpy(read_ply(p.with_name(p.stem + "-gt.ply"))[0])[None]))
+                  for p in plys]
+    assert metrics["3drimr"]["chamfer_m"]["mean"] == pytest.approx(np.mean(per_sample), rel=1e-4)
+    from rimr.dataset.stage2 import Stage2Dataset
+    items = Stage2Dataset(data, split="test", n_points=64, sampling="fps", seed=0)
+    coarse = [float(brute_chamfer(it["coarse"][None], it["gt"][None])) for it in items]
+    assert metrics["coarse_input"]["chamfer_m"]["mean"] == pytest.approx(np.mean(coarse), rel=1e-5)
+    assert metrics["coarse_input"]["chamfer_m"]["std"] == pytest.approx(np.std(coarse), rel=1e-4)
     assert "| coarse_input |" in res.output and "3DRIMR cars" in res.output
     assert metrics["fold"]["output_points"] == 32 and metrics["3drimr"]["output_points"] == 64
     res = runner.invoke(cli, ["evaluate", "stage2", "--checkpoint", ckpts[1], "--data", str(data),

@@ -221,7 +221,7 @@ def test_scenarios_build_deterministic_scenes():
 def test_lbox_lab_has_walls_floor_and_a_flag_robot_that_moves():
     from rimr.simulator.scene.meshio import from_trimesh
     from rimr.simulator.scene.scenarios import CLUTTER_ID0, build_scene, load_scenario
-    lbox = pytest.importorskip("rimr.simulator.scene.lbox", reason="L-box assets not written yet")
+    from rimr.simulator.scene import lbox
     asset = from_trimesh(lbox.make_lbox(), name="lbox", category="lbox", material="cardboard")
     rig = load_rig("3drimr-2snap")
     cfg = load_scenario("lbox-lab")

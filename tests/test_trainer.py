@@ -168,7 +168,13 @@ def test_task_without_discriminator_and_logs(tmp_path):
     assert records[-1]["eta_s"] == 0.0 and records[-1]["it_per_s"] > 0
     assert sorted(p.name for p in (tmp_path / "images").iterdir()) == ["step-0000002.png", "step-0000004.png",
                                                                         "step-0000006.png"]
-    assert any((tmp_path / "tb").iterdir())
+    # TensorBoard holds the same scalars as the CSV log
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(str(tmp_path / "tb"))
+    events.Reload()
+    logged = events.Scalars("G_total")
+    assert [e.step for e in logged] == [1, 2, 3, 4, 5, 6]
+    assert [e.value for e in logged] == pytest.approx([float(r["G_total"]) for r in rows], rel=1e-6)
 
 
 def test_learning_rate_schedule():
