@@ -53,7 +53,7 @@ def simulate_targets(targets, rig, *, seed: int, noise: bool, adc: bool) -> np.n
 @click.option("--no-noise", is_flag=True, help="Leave out thermal noise.")
 @click.option("--no-adc", is_flag=True, help="Leave out int16 ADC quantisation (and clipping).")
 def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no_adc) -> None:
-    """Simulate point targets and write a radar-only dataset folder (shard format, DESIGN.md 4)."""
+    """Simulate point targets and write a radar-only dataset folder (shard format, docs/contract.md)."""
     from rimr.dataset.processing import azimuth_sines, elevation_sines, radar_cube, range_axis_m
     from rimr.dataset.shards import write_manifest, write_shard
     from rimr.simulator.radar.dca1000 import write_capture

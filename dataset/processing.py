@@ -3,7 +3,7 @@
 Pure functions; every radar constant comes from the rig. `processing_torch` has the same functions
 for torch tensors and agrees with these within float32 tolerance.
 
-Cube axes (DESIGN.md section 3): [..., azimuth, elevation, range]. Angle bins are direction cosines:
+Cube axes (docs/contract.md): [..., azimuth, elevation, range]. Angle bins are direction cosines:
 azimuth bin i holds u = x / r = sin(az) cos(el) (equal to sin(az) at zero elevation), elevation bin j
 holds v = -y / r = sin(el); both grow with the index (to the right, upward). The virtual array sits on
 a grid of pitch g = `rig.array.grid_unit_wavelengths` (wavelengths at the start frequency f0) in the

@@ -70,7 +70,7 @@ def radar_cube(if_samples: torch.Tensor, rig: Rig) -> torch.Tensor:
     e_el = _tensor(_np.angle_steering(spec.elevation_bins, span_el), dev, torch.complex64)
     t = e_az @ grid.reshape(-1, span_az, span_el * spec.range_bins)  # B Az (Me R)
     cube = e_el @ t.reshape(-1, spec.azimuth_bins, span_el, spec.range_bins)  # B Az El R
-    parts = torch.view_as_real(cube)  # hypot: the same magnitudes as complex abs, 3x faster on CPU
+    parts = torch.view_as_real(cube)  # hypot: the magnitudes of complex abs, without its complex temporaries
     return torch.hypot(parts[..., 0], parts[..., 1]).reshape(lead + tuple(cube.shape[-3:]))
 
 

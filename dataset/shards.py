@@ -1,4 +1,4 @@
-"""Dataset shards and manifests (CONTRACT: DESIGN.md section 4, schema_version 1).
+"""Dataset shards and manifests: the contract of docs/contract.md (schema_version 1).
 
 A dataset is a folder with `manifest.json` and `shard-NNNNN.h5` files. `write_shard` writes one HDF5
 shard with deterministic bytes (no timestamps, fixed library version bounds, fixed chunking and
@@ -27,7 +27,7 @@ from rimr.simulator.files import atomic_file, sha256_file, write_json
 
 log = logging.getLogger(__name__)
 
-#: version of the shard layout in DESIGN.md section 4; readers refuse other versions
+#: version of the shard layout of docs/contract.md; readers refuse other versions
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "rimr-dataset"

@@ -37,7 +37,7 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator) 
     """Indices [n] of a greedy farthest-point subset of points [K, 3] (K >= n), seeded start.
 
     Each step adds the point farthest (Euclidean) from those chosen so far. Coordinates are kept as
-    three rows and updated in place, which is about 8x faster than [K, 3] temporaries per step.
+    three rows and updated in place, so no [K, 3] temporary is made per step.
     """
     x, y, z = np.ascontiguousarray(np.asarray(points, np.float64).T)  # 3 K
     k = len(x)

@@ -125,7 +125,7 @@ def orient_cube(cube: torch.Tensor, pool: tuple[int, int, int] = (1, 1, 1)) -> t
     """[B, Az, El, R] dataset cube -> [B, 1, El, Az, R] network input (top row = highest elevation),
     max-pooled by `pool` = (az, el, range) first (each must divide its axis)."""
     for axis, k in zip((1, 2, 3), pool):
-        if k > 1:  # the maximum of k strided slices: exact max pooling, 10x faster than max_pool3d on CPU
+        if k > 1:  # exact max pooling as the maximum of k strided slices (max_pool3d is slower on CPU)
             index = [slice(None)] * cube.dim()
             parts = []
             for j in range(k):

@@ -53,9 +53,8 @@ class Stage2Config:
     mlp2: tuple[int, ...] = (512, 1024)
     #: hidden widths of the fully connected decoder (three FC layers in all)
     fc_hidden: tuple[int, ...] = (1024, 1024)
-    #: normalisation between decoder FC layers*: "batch", "layer" or "none". BatchNorm over batches
-    #: of 4-8 clouds held the FC decoder back (small car run, dpn test Chamfer after 960 steps:
-    #: batch 0.275 m, none 0.226 m, layer 0.219 m; coarse input 0.339 m)
+    #: normalisation between decoder FC layers*: "batch", "layer" or "none" (LayerNorm: its statistics
+    #: do not depend on the batch of 4-8 clouds; the measurements behind it are in docs/results)
     norm: str = "layer"
     #: hidden width of D_p2p's scoring head (two FC layers in all)
     d_hidden: int = 512

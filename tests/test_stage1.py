@@ -193,9 +193,9 @@ def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
           "--max-steps", "1"])
     assert load_checkpoint(tmp_path / "run-device" / "checkpoint.pt")["config"]["task"]["cube_maker"] == "device"
     first = [next(csv.DictReader((folder / "log.csv").open())) for folder in (run, tmp_path / "run-device")]
-    # The cubes agree to float32 rounding (1.2e-7), and G's first L1 loss with them (measured: noise of
-    # 1e-7 on the cube moves it by 1e-5 relative). D's losses are not compared: at initialisation its
-    # BatchNorm layers see near-constant activations and amplify the same noise to 1e-2 relative.
+    # The cubes agree to float32 rounding, and so does G's first L1 loss, to well within 1e-4 relative.
+    # D's losses are not compared: at initialisation its BatchNorm layers see near-constant activations
+    # and amplify the same rounding far beyond it.
     assert float(first[1]["G_l1"]) == pytest.approx(float(first[0]["G_l1"]), rel=1e-4)
 
     _cli(["predict", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--out", str(pred),

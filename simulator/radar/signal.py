@@ -1,6 +1,6 @@
 """IF synthesis: propagation paths -> dechirped FMCW samples per virtual antenna, receiver noise, ADC.
 
-IF model (DESIGN.md section 2): for a path of total length L seen by virtual antenna a, with delay
+IF model (docs/physics.md): for a path of total length L seen by virtual antenna a, with delay
 tau = L / c, the complex IF sample n is
 
     a_p * exp(j 2 pi (f0 tau + S tau t_n - S tau^2 / 2)),   t_n = n / fs,
