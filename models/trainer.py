@@ -38,9 +38,10 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file, write_json
 
-from .checkpoints import read_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .checkpoints import rng_state, save_checkpoint, set_rng_state
 from .config import Config
 from .device import choose_device
+from .stages import load_checkpoint
 from .task import GanTask
 
 log = logging.getLogger(__name__)
@@ -182,8 +183,7 @@ class Trainer:
         }
 
     def load_state_dict(self, ckpt: dict[str, Any], source: str = "checkpoint") -> None:
-        if ckpt.get("stage") != self.config.stage:
-            raise RimrError(f"{source}: is a {ckpt.get('stage')!r} checkpoint, not {self.config.stage!r}")
+        """Take over a checkpoint of this stage (`load_checkpoint(path, stage=...)` checked that)."""
         if set(ckpt["models"]) != set(self.bare):
             raise RimrError(f"{source}: holds networks {sorted(ckpt['models'])}, expected {sorted(self.bare)}")
         try:
@@ -202,7 +202,7 @@ class Trainer:
     def resume(self, path: str | Path | None = None) -> None:
         """Continue from a checkpoint (default RUN/checkpoint.pt) of this stage and this data's rig."""
         path = Path(path) if path else self.run_dir / "checkpoint.pt"
-        ckpt = read_checkpoint(path)
+        ckpt = load_checkpoint(path, stage=self.config.stage)
         if self.rig_json is not None and ckpt.get("rig") not in (None, self.rig_json):
             raise RimrError(f"{path}: was trained on data with another rig than this run's data")
         self.load_state_dict(ckpt, str(path))

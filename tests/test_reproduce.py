@@ -120,7 +120,11 @@ def test_reconstruct_from_captures_and_dataset(tmp_path, smoke_run):
              prog_name="rimr", standalone_mode=False)
     pts, _ = read_ply(tmp_path / "a.ply")
     assert pts.shape == (256, 3) and np.all(np.isfinite(pts))
-    assert (tmp_path / "a.png").stat().st_size > 10_000
+    from PIL import Image
+    preview = np.asarray(Image.open(tmp_path / "a.png").convert("RGB")).astype(int)
+    assert preview.shape == (576, 1080, 3)  # 12 x 6.4 in at 90 dpi: four depth views over two clouds
+    depth_row = preview[:288]
+    assert np.count_nonzero(depth_row.max(-1) - depth_row.min(-1) > 60) > 5000  # the 5 m planes, coloured
     for name in ("b.ply", "c.ply"):  # same input twice: same bytes
         cli.main(args=args + ["--input", str(out / "data"), "--sample", "3", "--out", str(tmp_path / name)],
                  prog_name="rimr", standalone_mode=False)
