@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib
 import logging
 import signal
 import sys
@@ -69,3 +70,43 @@ def run_cli(group: click.Group, prog: str, argv: list[str] | None = None) -> Non
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         click.echo(f"{prog}: error: {msg}", err=True)
         sys.exit(EXIT_BAD_INPUT)
+
+
+class LazyGroup(click.Group):
+    """A click group whose subcommands are imported when they are used, so `--help` and the other
+    commands do not pay for torch. `lazy` maps a subcommand name to "module:attribute" (a command) or
+    to "module:factory(module:argument)" (a command made by the factory); `summaries` gives the
+    one-line help shown for a subcommand that is not imported yet (else help imports it)."""
+
+    def __init__(self, *args, lazy: dict[str, str] | None = None, summaries: dict[str, str] | None = None,
+                 **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.lazy, self.summaries = dict(lazy or {}), dict(summaries or {})
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(set(super().list_commands(ctx)) | set(self.lazy))
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name in self.commands or name not in self.lazy:
+            return super().get_command(ctx, name)
+        module, _, attr = self.lazy[name].partition(":")
+        factory, _, argument = attr.partition("(")
+        target = getattr(importlib.import_module(module, __package__), factory)
+        if argument:
+            arg_module, _, arg_attr = argument.rstrip(")").partition(":")
+            target = target(getattr(importlib.import_module(arg_module, __package__), arg_attr))
+        self.add_command(target, name)
+        return target
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = []
+        for name in self.list_commands(ctx):
+            if name not in self.commands and name in self.summaries:
+                rows.append((name, self.summaries[name]))
+                continue
+            command = self.get_command(ctx, name)
+            if command is not None and not command.hidden:
+                rows.append((name, command.get_short_help_str(formatter.width - 6 - len(name))))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)

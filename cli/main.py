@@ -3,40 +3,39 @@ from __future__ import annotations
 
 import click
 
-from . import stage1, stage2
-from .common import run_cli
-from .reconstruct import reconstruct_command
-from .reproduce import reproduce_command
-from .stages import evaluate_command, predict_command, train_command
+from .common import LazyGroup, run_cli
+
+#: the stages' command modules (cli/stage1.py, cli/stage2.py); their commands import torch when used
+_STAGES = ("stage1", "stage2")
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]},
+             lazy={"reproduce": ".reproduce:reproduce_command", "reconstruct": ".reconstruct:reconstruct_command"},
+             summaries={"reproduce": "Run a whole experiment: data, both stages, evaluations, report.md.",
+                        "reconstruct": "Four radar captures -> Stage 1 -> Stage 2 -> a point cloud (PLY)."})
 @click.version_option(package_name="rimr")
 def cli() -> None:
     """3DRIMR trainer: radar cube -> depth image (stage 1), four depth views -> point cloud (stage 2)."""
 
 
-@cli.group()
+def _stage_group(kind: str) -> dict[str, str]:
+    """`rimr KIND STAGE` for every stage, made by the one factory of cli/stages.py."""
+    return {stage: f".stages:{kind}_command(.{stage}:COMMANDS)" for stage in _STAGES}
+
+
+@cli.group(cls=LazyGroup, lazy=_stage_group("train"))
 def train() -> None:
     """Train a stage."""
 
 
-@cli.group()
+@cli.group(cls=LazyGroup, lazy=_stage_group("predict"))
 def predict() -> None:
     """Run a trained stage over a dataset."""
 
 
-@cli.group()
+@cli.group(cls=LazyGroup, lazy=_stage_group("evaluate"))
 def evaluate() -> None:
     """Score a trained stage on a dataset."""
-
-
-for _commands in (stage1.COMMANDS, stage2.COMMANDS):
-    train.add_command(train_command(_commands))
-    predict.add_command(predict_command(_commands))
-    evaluate.add_command(evaluate_command(_commands))
-cli.add_command(reproduce_command)
-cli.add_command(reconstruct_command)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -175,3 +175,14 @@ def test_a_planted_pickle_payload_does_not_run(runs, stage2_data, tmp_path, caps
     # the same file is what an unsafe load would have run
     torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     assert marker.is_dir()
+
+
+def test_rimr_help_does_not_import_the_trainer():
+    """The stage commands load when used: `rimr --help` works where torch cannot be imported."""
+    import subprocess
+    import sys
+    code = "import sys\nsys.modules['torch'] = None\nfrom rimr.cli.main import main\nmain(['--help'])\n"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for name in ("train", "predict", "evaluate", "reproduce", "reconstruct"):
+        assert f"  {name} " in out.stdout

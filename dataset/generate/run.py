@@ -34,8 +34,8 @@ def shard_attrs(config: GenerateConfig, scene: dict) -> dict[str, Any]:
 
 
 def stack_samples(samples: Sequence[dict]) -> dict[str, np.ndarray]:
-    """Per-sample dicts (keys without the sample axis) -> shard arrays; "static/..." keys are
-    stored once under their name without the prefix, "scene" is dropped."""
+    """Per-sample dicts (keys without the sample axis) -> shard arrays; static keys (antenna positions,
+    intrinsics: `shards.is_static`) are stored once, without a sample axis; "scene" is dropped."""
     out: dict[str, np.ndarray] = {}
     for key in samples[0]:
         if key == "scene":
