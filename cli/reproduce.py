@@ -13,50 +13,87 @@ import os
 import platform
 import shlex
 import shutil
-import subprocess
 import time
-import tomllib
-from importlib import resources
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import click
 
+from rimr.models.report import load_json, stage1_figure, write_report
+from rimr.models.stage2_networks import VARIANTS
+from rimr.models.stages import load_config
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import write_json
+from rimr.simulator.presets import PresetKind, build_dataclass, load
+from rimr.simulator.provenance import (BACKEND_LIBRARIES, CONSTRAINTS_FILE, REPO_ROOT, SHARD_LIBRARIES,
+                                       TRAINING_LIBRARIES, code_revision, constraint_differences, library_versions)
+
+from .sim import cli as sim_cli
 
 EXPERIMENTS = ("cars", "lbox")
 SCALES = ("smoke", "small", "paper")
 STATE_FILE = "steps.json"
-_REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_plan(experiment: str, scale: str) -> dict[str, Any]:
-    text = (resources.files("rimr.models") / "presets" / "reproduce.toml").read_text()
-    plans = tomllib.loads(text)
-    try:
-        return dict(plans[experiment][scale])
-    except KeyError:
-        raise KeyError(f"no reproduction plan {experiment}/{scale}; plans: "
-                       + ", ".join(f"{e}/{s}" for e in plans for s in plans[e])) from None
+@dataclass(frozen=True)
+class StagePlan:
+    """How the plan trains one stage (the `[stage1]` and `[stage2]` tables)."""
+
+    config: str  #: training config preset or file
+    steps: int = 0  #: stop after this many steps; 0 = the config's epochs
+    set: tuple[str, ...] = ()  #: `--set KEY=VALUE` overrides
+    #: Stage 1 only: `--flying-pixel-jump-m` of its predict and evaluate steps (None = the checkpoint's)
+    flying_pixel_jump_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise RimrError(f"steps must be >= 0, got {self.steps}")
+
+
+@dataclass(frozen=True)
+class ReproducePlan:
+    """What `rimr reproduce EXPERIMENT --scale SCALE` generates and trains (cli/presets/*.toml)."""
+
+    meshes: str  #: mesh folder, relative to the repository root or the current folder
+    scenario: str
+    rig: str
+    quality: str
+    orientations: int
+    stage1: StagePlan
+    stage2: StagePlan
+    variants: tuple[str, ...]
+    test_fraction: float | None = None  #: share of orientations in the test split ...
+    split: str | None = None  #: ... or a split preset (exactly one of the two)
+    eval_max_views: int = 0  #: Stage-1 evaluation on at most this many views; 0 = all
+
+    def __post_init__(self) -> None:
+        if (self.split is None) == (self.test_fraction is None):
+            raise RimrError(f"give exactly one of split and test_fraction, got {self.split!r} and "
+                            f"{self.test_fraction!r}")
+        if self.stage2.flying_pixel_jump_m is not None:
+            raise RimrError("stage2.flying_pixel_jump_m: only Stage 1 predicts depth")
+        if not self.variants:
+            raise RimrError("variants: name at least one Stage-2 variant")
+
+    def stage(self, name: str) -> StagePlan:
+        return {"stage1": self.stage1, "stage2": self.stage2}[name]
+
+
+#: the reproduction plans shipped in cli/presets/, named EXPERIMENT-SCALE
+PLANS = PresetKind("reproduction plan", "rimr.cli")
+
+
+def load_plan(experiment: str, scale: str) -> ReproducePlan:
+    data, source = load(PLANS, f"{experiment}-{scale}")
+    return build_dataclass(ReproducePlan, data, source)
 
 
 def _resolve_meshes(value: str) -> Path:
-    for base in (Path.cwd(), _REPO_ROOT):
+    for base in (Path.cwd(), REPO_ROOT):
         if (base / value).exists():
             return (base / value).resolve()
-    raise RimrError(f"{value}: mesh folder not found (looked in {Path.cwd()} and {_REPO_ROOT}); pass --meshes")
-
-
-def _revision() -> str:
-    try:
-        rev = subprocess.run(["git", "-C", str(_REPO_ROOT), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(_REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return rev + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        from importlib.metadata import version
-        return f"rimr {version('rimr')} (no git checkout)"
+    raise RimrError(f"{value}: mesh folder not found (looked in {Path.cwd()} and {REPO_ROOT}); pass --meshes")
 
 
 def _machine() -> str:
@@ -74,9 +111,7 @@ class Steps:
         self.this_run: dict[str, dict] = {}
 
     def _save(self) -> None:
-        tmp = self.path.with_name(STATE_FILE + ".tmp")
-        tmp.write_text(json.dumps(self.state, indent=1, sort_keys=True) + "\n")
-        tmp.replace(self.path)
+        write_json(self.path, self.state, indent=1, sort_keys=True)
 
     def run(self, name: str, args: list[str], upstream: list[str], outputs: list[Path],
             action: Callable[[bool], None], inputs: Any = None) -> str:
@@ -109,14 +144,29 @@ class Steps:
         action(resume)
         seconds = time.perf_counter() - t0 + (done.get("seconds", 0.0) if resume and done else 0.0)
         self.state[name] = {"hash": digest, "finished": True, "seconds": seconds, "args": args,
-                            "revision": _revision()}
+                            "revision": code_revision(mark_changes=True)}
         self._save()
         self.this_run[name] = {"seconds": seconds, "skipped": False, "revision": self.state[name]["revision"]}
         return digest
 
 
+def _pinning(libraries: dict[str, str]) -> str:
+    """How the installed libraries compare with constraints.txt, in words (for the log and report)."""
+    if not CONSTRAINTS_FILE.is_file():
+        return f"not checked ({CONSTRAINTS_FILE.name} is not beside the code: not a checkout)"
+    differ = constraint_differences(libraries)
+    return f"differ from {CONSTRAINTS_FILE.name}: " + ", ".join(differ) if differ else \
+        f"as pinned in {CONSTRAINTS_FILE.name}"
+
+
 def _invoke(group: click.Group, args: list[str]) -> None:
     group.main(args=args, prog_name=group.name or "rimr", standalone_mode=False)
+
+
+def _rimr(args: list[str]) -> None:
+    """Run `rimr ARGS` (the group this command runs in) with --overwrite: the ledger decided that the
+    step runs, so whatever a lost ledger left in its folder goes."""
+    _invoke(click.get_current_context().find_root().command, args + ["--overwrite"])
 
 
 @click.command("reproduce")
@@ -130,13 +180,16 @@ def _invoke(group: click.Group, args: list[str]) -> None:
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> None:
     """Generate the dataset, train Stage 1, predict depth, train the Stage-2 variants, evaluate, report."""
-    from rimr.models.report import load_json, stage1_figure, write_report
-
-    from .main import cli as rimr_cli
-    from .sim import cli as sim_cli
 
     plan = load_plan(experiment, scale)
-    mesh_dir = Path(meshes).resolve() if meshes else _resolve_meshes(plan["meshes"])
+    libraries = library_versions(TRAINING_LIBRARIES + SHARD_LIBRARIES + BACKEND_LIBRARIES["embree"])
+    pinning = _pinning(libraries)
+    click.echo(f"rimr reproduce: library versions {pinning}", err=True)
+    unknown = sorted(set(plan.variants) - set(VARIANTS))
+    if unknown:
+        raise RimrError(f"reproduction plan {experiment}-{scale}: variants {unknown} unknown; known: "
+                        f"{', '.join(sorted(VARIANTS))}")
+    mesh_dir = Path(meshes).resolve() if meshes else _resolve_meshes(plan.meshes)
     if not mesh_dir.exists():
         raise RimrError(f"{mesh_dir}: mesh folder not found")
     out = out.resolve()
@@ -146,56 +199,56 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
                          + (["--meshes", meshes] if meshes else []) + ["--seed", str(seed)])
     data, stage1, pred1 = out / "data", out / "stage1", out / "pred1"
 
-    gen = ["generate", "--meshes", str(mesh_dir), "--out", str(data), "--orientations", str(plan["orientations"]),
-           "--quality", plan["quality"], "--rig", plan["rig"], "--scenario", plan["scenario"], "--seed", str(seed),
+    gen = ["generate", "--meshes", str(mesh_dir), "--out", str(data), "--orientations", str(plan.orientations),
+           "--quality", plan.quality, "--rig", plan.rig, "--scenario", plan.scenario, "--seed", str(seed),
            "--workers", str(workers)]
-    gen += ["--split", plan["split"]] if "split" in plan else ["--test-fraction", str(plan["test_fraction"])]
-    from rimr.simulator.generate_config import build_config
-    gen_config = build_config([mesh_dir], orientations=plan["orientations"], rig=plan["rig"],
-                              scenario=plan["scenario"], seed=seed, quality=plan["quality"],
-                              split=plan.get("split"), test_fraction=plan.get("test_fraction"), check_meshes=False)
+    gen += ["--split", plan.split] if plan.split else ["--test-fraction", str(plan.test_fraction)]
+    from rimr.dataset.generate import build_config
+    gen_config = build_config([mesh_dir], orientations=plan.orientations, rig=plan.rig, scenario=plan.scenario,
+                              seed=seed, quality=plan.quality, split=plan.split, test_fraction=plan.test_fraction,
+                              check_meshes=False)
     steps.run("generate", gen, [], [data / "manifest.json"], lambda resume: _invoke(sim_cli, gen),
               inputs=gen_config.config_hash)
 
     def overrides(stage: str) -> list[str]:
-        return plan[f"{stage}_set"] + ([f"train.device={device}"] if device != "auto" else [])
+        return list(plan.stage(stage).set) + ([f"train.device={device}"] if device != "auto" else [])
 
     def train_args(stage: str, data_dir: Path, run: Path, extra: list[str]) -> list[str]:
-        args = ["train", stage, "--data", str(data_dir), "--out", str(run), "--config", plan[f"{stage}_config"]]
-        if plan[f"{stage}_steps"]:
-            args += ["--max-steps", str(plan[f"{stage}_steps"])]
+        args = ["train", stage, "--data", str(data_dir), "--out", str(run), "--config", plan.stage(stage).config]
+        if plan.stage(stage).steps:
+            args += ["--max-steps", str(plan.stage(stage).steps)]
         for kv in overrides(stage):
             args += ["--set", kv]
         return args + extra
 
     def trainer(args: list[str], run: Path) -> Callable[[bool], None]:
         def action(resume: bool) -> None:
-            resumable = resume and (run / "checkpoint.pt").is_file()
-            _invoke(rimr_cli, args + (["--resume"] if resumable else []))
+            # --resume continues the checkpoint, or starts afresh when the step died before one
+            root = click.get_current_context().find_root().command
+            _invoke(root, args + (["--resume"] if resume else ["--overwrite"]))
         return action
 
     def resolved(stage: str) -> dict:
         """The training config the preset name and overrides stand for (so an edited preset retrains)."""
-        from rimr.models.config import load_config
-        return load_config(plan[f"{stage}_config"], overrides(stage), stage=stage).to_dict()
+        return load_config(plan.stage(stage).config, overrides(stage), stage=stage).to_dict()
 
     t1 = train_args("stage1", data, stage1, [])
     steps.run("train-stage1", t1, ["generate"], [stage1], trainer(t1, stage1),
               inputs=resolved("stage1"))
     stage1_opts = []
-    if "stage1_flying_pixel_jump_m" in plan:
-        stage1_opts = ["--flying-pixel-jump-m", str(plan["stage1_flying_pixel_jump_m"])]
+    if plan.stage1.flying_pixel_jump_m is not None:
+        stage1_opts = ["--flying-pixel-jump-m", str(plan.stage1.flying_pixel_jump_m)]
     p1 = ["predict", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--out", str(pred1),
           "--device", device, *stage1_opts]
-    steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _invoke(rimr_cli, p1))
+    steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _rimr(p1))
     e1 = ["evaluate", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--split", "test",
           "--out", str(out / "eval1"), "--device", device, *stage1_opts]
-    if plan.get("eval_max_views"):
-        e1 += ["--max-items", str(plan["eval_max_views"])]
-    steps.run("evaluate-stage1", e1, ["train-stage1"], [out / "eval1" / "metrics.json"], lambda r: _invoke(rimr_cli, e1))
+    if plan.eval_max_views:
+        e1 += ["--max-items", str(plan.eval_max_views)]
+    steps.run("evaluate-stage1", e1, ["train-stage1"], [out / "eval1" / "metrics.json"], lambda r: _rimr(e1))
 
     runs = []
-    for variant in plan["variants"]:
+    for variant in plan.variants:
         run = out / f"stage2-{variant}"
         t2 = train_args("stage2", pred1, run, ["--variant", variant])
         steps.run(f"train-stage2-{variant}", t2, ["predict-stage1"], [run], trainer(t2, run),
@@ -203,22 +256,23 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
         runs.append(run)
     e2 = ["evaluate", "stage2", *sum((["--checkpoint", str(r / "checkpoint.pt")] for r in runs), []),
           "--data", str(pred1), "--split", "test", "--out", str(out / "eval2"), "--device", device]
-    steps.run("evaluate-stage2", e2, [f"train-stage2-{v}" for v in plan["variants"]] + ["predict-stage1"],
-              [out / "eval2" / "metrics.json"], lambda r: _invoke(rimr_cli, e2))
+    steps.run("evaluate-stage2", e2, [f"train-stage2-{v}" for v in plan.variants] + ["predict-stage1"],
+              [out / "eval2" / "metrics.json"], lambda r: _rimr(e2))
 
     eval2 = load_json(out / "eval2" / "metrics.json")
-    best = min(plan["variants"], key=lambda v: eval2.get(v, {}).get("chamfer_m", {}).get("mean", float("inf")))
+    best = min(plan.variants, key=lambda v: eval2.get(v, {}).get("chamfer_m", {}).get("mean", float("inf")))
     clouds = out / "clouds"
     p2 = ["predict", "stage2", "--checkpoint", str(out / f"stage2-{best}" / "checkpoint.pt"), "--data", str(pred1),
           "--split", "test", "--out", str(clouds), "--with-input", "--figures", "2", "--device", device]
-    steps.run("predict-stage2", p2, ["evaluate-stage2"], [clouds], lambda r: _invoke(rimr_cli, p2))
+    steps.run("predict-stage2", p2, ["evaluate-stage2"], [clouds], lambda r: _rimr(p2))
     fig1 = out / "figures" / "stage1.png"
     steps.run("figures", [str(fig1)], ["predict-stage1"], [fig1], lambda r: stage1_figure(data, pred1, fig1))
 
     figures = {"Stage 1: radar input | Stage-1 output | ground truth": [fig1] if fig1.exists() else [],
                f"Stage 2 ({best}): input | output | ground truth": sorted(clouds.glob("*.png"))}
-    report = write_report(out, experiment=experiment, scale=scale, command=command, revision=_revision(),
-                          steps=steps.this_run,
+    report = write_report(out, experiment=experiment, scale=scale, command=command,
+                          revision=code_revision(mark_changes=True), steps=steps.this_run,
+                          libraries=libraries, pinning=pinning,
                           eval1=load_json(out / "eval1" / "metrics.json"), eval2=eval2, figures=figures,
                           machine=_machine())
     click.echo(f"rimr reproduce: wrote {report}")

@@ -29,8 +29,8 @@ def _refine(values: np.ndarray, i: int, axis: np.ndarray) -> float:
 
 def simulate_targets(targets, rig, *, seed: int, noise: bool, adc: bool) -> np.ndarray:
     """IF samples complex64 [A, N] of point targets through the receiver model."""
-    from rimr.simulator.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
-    from rimr.simulator.targets import point_targets
+    from rimr.simulator.radar.signal import add_thermal_noise, dequantize_adc, quantize_adc, synthesize_if
+    from rimr.simulator.radar.targets import point_targets
 
     x = synthesize_if(point_targets(targets, rig), rig)
     if noise:
@@ -53,14 +53,14 @@ def simulate_targets(targets, rig, *, seed: int, noise: bool, adc: bool) -> np.n
 @click.option("--no-noise", is_flag=True, help="Leave out thermal noise.")
 @click.option("--no-adc", is_flag=True, help="Leave out int16 ADC quantisation (and clipping).")
 def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no_adc) -> None:
-    """Simulate point targets and write a radar-only dataset folder (shard format, DESIGN.md 4)."""
+    """Simulate point targets and write a radar-only dataset folder (shard format, docs/contract.md)."""
     from rimr.dataset.processing import azimuth_sines, elevation_sines, radar_cube, range_axis_m
     from rimr.dataset.shards import write_manifest, write_shard
-    from rimr.simulator.dca1000 import write_capture
-    from rimr.simulator.generate import _code_revision, _package_version
-    from rimr.simulator.rig import load_rig
-    from rimr.simulator.signal import thermal_noise_power_w
-    from rimr.simulator.targets import PointTarget, check_in_range, received_power_w
+    from rimr.simulator.radar.dca1000 import write_capture
+    from rimr.simulator import provenance
+    from rimr.simulator.radar.rig import load_rig
+    from rimr.simulator.radar.signal import thermal_noise_power_w
+    from rimr.simulator.radar.targets import PointTarget, check_in_range, received_power_w
     from rimr.simulator.geometry import spherical_to_sensor
 
     targets = [PointTarget.parse(s) for s in target_specs]
@@ -73,8 +73,7 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
                           "elevation_deg": t.elevation_deg, "rcs_m2": t.rcs_m2} for t in targets]}
     config_hash = hashlib.sha256(json.dumps({"rig": rig.to_dict(), "scene": scene},
                                             sort_keys=True).encode()).hexdigest()
-    generator = {"package": "rimr", "version": _package_version(), "revision": _code_revision(),
-                 "config_hash": config_hash, "command": "rimr-sim targets"}
+    generator = provenance.generator(config_hash, command="rimr-sim targets")
     arrays = {
         "radar/if": x[None, None].astype(np.complex64),  # S V A N
         "radar/antennas": rig.virtual_positions_m.astype(np.float32),

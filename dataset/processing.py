@@ -3,7 +3,7 @@
 Pure functions; every radar constant comes from the rig. `processing_torch` has the same functions
 for torch tensors and agrees with these within float32 tolerance.
 
-Cube axes (DESIGN.md section 3): [..., azimuth, elevation, range]. Angle bins are direction cosines:
+Cube axes (docs/contract.md): [..., azimuth, elevation, range]. Angle bins are direction cosines:
 azimuth bin i holds u = x / r = sin(az) cos(el) (equal to sin(az) at zero elevation), elevation bin j
 holds v = -y / r = sin(el); both grow with the index (to the right, upward). The virtual array sits on
 a grid of pitch g = `rig.array.grid_unit_wavelengths` (wavelengths at the start frequency f0) in the
@@ -14,10 +14,11 @@ bin centres u_k = (k - M/2) / (M g) * f0 / f_c after fftshift (3 % finer than at
 chirp: ignoring this shifts a target at 30 degrees by half a SAR beamwidth). Range bin k is at
 k c fs / (2 S K) for a K-point range FFT.
 
-Normalisation: the range window is scaled to unit sum and the angle sum is divided by the number of
-occupied grid cells, so a single point target of IF amplitude |a| peaks at about |a| in the cube.
-Only the range axis is windowed (`rig.cube.window`); the angle FFTs are unwindowed because the
-elevation aperture can be as small as two cells.
+Windows: the range FFT takes `rig.cube.window`; the angle transforms weight every occupied grid cell by
+`rig.cube.angle_window` over the azimuth and over the elevation span of the array (Taylor, -30 dB
+sidelobes and nbar 4, by default: unwindowed, a glint's -13 dB sidelobes streak across every azimuth);
+an axis of fewer than three cells is left unweighted. Normalisation: the range window and the angle
+weights are scaled to unit sum, so a single point target of IF amplitude |a| peaks at about |a|.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ import numpy as np
 from scipy import ndimage
 
 from rimr.simulator.constants import SPEED_OF_LIGHT_M_PER_S
-from rimr.simulator.rig import Rig
+from rimr.simulator.radar.rig import Rig
 
 
 def make_window(name: str, n: int) -> np.ndarray:
@@ -85,6 +86,28 @@ def grid_cells(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return cells, inverse.reshape(-1), counts
 
 
+def _axis_window(name: str, n: int) -> np.ndarray:
+    if n < 3 or name == "rect":
+        return np.ones(n)
+    if name == "taylor":
+        from scipy.signal import windows
+        return windows.taylor(n, nbar=4, sll=30, norm=False)
+    return {"hann": np.hanning, "hamming": np.hamming, "blackman": np.blackman}[name](n)
+
+
+@lru_cache(maxsize=16)
+def angle_weights(rig: Rig) -> np.ndarray:
+    """Weights [C] of the occupied grid cells (`grid_cells` order) in the angle transforms: the rig's
+    angle window over the azimuth and the elevation span, their product per cell, summing to 1."""
+    cells, _, _ = grid_cells(rig)
+    span_az, span_el = (int(v) + 1 for v in cells.max(axis=0))
+    name = rig.cube.angle_window
+    w = _axis_window(name, span_az)[cells[:, 0]] * _axis_window(name, span_el)[cells[:, 1]]
+    w = w / w.sum()
+    w.setflags(write=False)
+    return w
+
+
 def angle_steering(bins: int, span: int) -> np.ndarray:
     """[bins, span] complex128: exp(+2 pi j m (k - bins/2) / bins), the zero-padded, fftshifted DFT
     of `span` occupied grid cells (row k = output bin, column m = grid cell)."""
@@ -109,11 +132,11 @@ def radar_cube(if_samples: np.ndarray, rig: Rig) -> np.ndarray:
     cells, inverse, counts = grid_cells(rig)
     acc = np.zeros((len(cells),) + lead + (spec.range_bins,), np.complex128)  # C ... R
     np.add.at(acc, inverse, np.moveaxis(r, -2, 0))
-    acc /= counts.reshape((-1,) + (1,) * (acc.ndim - 1))
+    acc *= (angle_weights(rig) / counts).reshape((-1,) + (1,) * (acc.ndim - 1))
     span_az, span_el = (int(v) + 1 for v in cells.max(axis=0))
     grid = np.zeros(lead + (span_az, span_el, spec.range_bins), np.complex128)  # ... Ma Me R
     grid[..., cells[:, 0], cells[:, 1], :] = np.moveaxis(acc, 0, -2)
-    e_az = angle_steering(spec.azimuth_bins, span_az) / len(cells)  # Az Ma; 1/C: peak = amplitude
+    e_az = angle_steering(spec.azimuth_bins, span_az)  # Az Ma (the weights sum to 1: peak = amplitude)
     e_el = angle_steering(spec.elevation_bins, span_el)  # El Me
     t = e_az @ grid.reshape(lead + (span_az, span_el * spec.range_bins))  # ... Az (Me R)
     t = t.reshape(lead + (spec.azimuth_bins, span_el, spec.range_bins))

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from rimr.simulator.rig import Rig
+from rimr.simulator.radar.rig import Rig
 
 from . import processing as _np
 
@@ -62,15 +62,15 @@ def radar_cube(if_samples: torch.Tensor, rig: Rig) -> torch.Tensor:
     r = r.reshape((-1,) + tuple(r.shape[-2:]))  # B A R
     acc = torch.zeros((r.shape[0], len(cells), spec.range_bins), dtype=r.dtype, device=dev)  # B C R
     acc.index_add_(1, torch.as_tensor(inverse, device=dev), r)
-    acc = acc / _tensor(counts, dev).reshape(1, -1, 1)
+    acc = acc * _tensor(_np.angle_weights(rig) / counts, dev).reshape(1, -1, 1)
     span_az, span_el = (int(v) + 1 for v in cells.max(axis=0))
     grid = torch.zeros((r.shape[0], span_az * span_el, spec.range_bins), dtype=r.dtype, device=dev)
     grid[:, torch.as_tensor(cells[:, 0] * span_el + cells[:, 1], device=dev), :] = acc
-    e_az = _tensor(_np.angle_steering(spec.azimuth_bins, span_az) / len(cells), dev, torch.complex64)
+    e_az = _tensor(_np.angle_steering(spec.azimuth_bins, span_az), dev, torch.complex64)
     e_el = _tensor(_np.angle_steering(spec.elevation_bins, span_el), dev, torch.complex64)
     t = e_az @ grid.reshape(-1, span_az, span_el * spec.range_bins)  # B Az (Me R)
     cube = e_el @ t.reshape(-1, spec.azimuth_bins, span_el, spec.range_bins)  # B Az El R
-    parts = torch.view_as_real(cube)  # hypot: the same magnitudes as complex abs, 3x faster on CPU
+    parts = torch.view_as_real(cube)  # hypot: the magnitudes of complex abs, without its complex temporaries
     return torch.hypot(parts[..., 0], parts[..., 1]).reshape(lead + tuple(cube.shape[-3:]))
 
 

@@ -1,4 +1,4 @@
-"""Dataset shards and manifests (CONTRACT: DESIGN.md section 4, schema_version 1).
+"""Dataset shards and manifests: the contract of docs/contract.md (schema_version 2).
 
 A dataset is a folder with `manifest.json` and `shard-NNNNN.h5` files. `write_shard` writes one HDF5
 shard with deterministic bytes (no timestamps, fixed library version bounds, fixed chunking and
@@ -12,7 +12,6 @@ S are "per-sample"; the static ones (`*/antennas`, `*/tx`, `*/rx`, `camera/intri
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -24,11 +23,12 @@ import h5py
 import numpy as np
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import atomic_file, sha256_file, write_json
 
 log = logging.getLogger(__name__)
 
-#: version of the shard layout in DESIGN.md section 4; readers refuse other versions
-SCHEMA_VERSION = 1
+#: version of the shard layout of docs/contract.md; readers refuse other versions
+SCHEMA_VERSION = 2
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "rimr-dataset"
 #: HDF5 object-header format bounds: 1.8 (dense attribute storage for the long rig JSON) .. 1.10
@@ -73,14 +73,6 @@ def is_static(key: str) -> bool:
     """True for arrays without a sample axis (antenna positions, camera intrinsics)."""
     return key in _STATIC_KEYS or (key.partition("/")[0].startswith("radar")
                                     and key.rpartition("/")[2] in _STATIC_LEAVES)
-
-
-def sha256_file(path: str | Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -157,14 +149,14 @@ def write_shard(path: str | Path, arrays: Mapping[str, np.ndarray], attrs: Mappi
 
     `arrays` maps HDF5 paths to arrays (see CONTRACT); string arrays are stored as variable-length
     UTF-8. `attrs` holds the root attributes (`rig`, `scene`, `generator`; dicts are stored as sorted
-    JSON); `schema_version` is added. The file is written as `<path>.<pid>.tmp` and renamed, so a crash
-    leaves no file under the final name. The same input gives the same bytes.
+    JSON); `schema_version` is added. The file is written under a temporary name and renamed
+    (`files.atomic_file`), so a crash leaves no file under the final name. The same input gives the
+    same bytes.
     """
     path = Path(path)
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     _check_arrays(arrays)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_file(path) as tmp:
         with h5py.File(tmp, "w", libver=LIBVER, track_order=False) as f:
             f.attrs["schema_version"] = np.int64(SCHEMA_VERSION)
             for name in sorted(attrs):
@@ -182,24 +174,10 @@ def write_shard(path: str | Path, arrays: Mapping[str, np.ndarray], attrs: Mappi
                 else:
                     group.create_dataset(leaf, data=value, track_times=False, **_storage(key, value))
         digest = sha256_file(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return digest
 
 
 # ---------------------------------------------------------------------------------------------
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(json.dumps(data, sort_keys=True, indent=1) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def write_manifest(root: str | Path, shards: Sequence[Mapping[str, Any]], *, config_hash: str,
                    split: Sequence[str] | None = None, extra: Mapping[str, Any] | None = None,
                    name: str = MANIFEST_NAME) -> Path:
@@ -234,9 +212,7 @@ def write_manifest(root: str | Path, shards: Sequence[Mapping[str, Any]], *, con
         "shards": entries,
         "split": list(split) if split is not None else None,
     })
-    path = root / name
-    _write_json_atomic(path, data)
-    return path
+    return write_json(root / name, data, sort_keys=True, indent=1)
 
 
 def read_manifest(root: str | Path, name: str = MANIFEST_NAME) -> dict[str, Any]:
@@ -258,8 +234,7 @@ def read_manifest(root: str | Path, name: str = MANIFEST_NAME) -> dict[str, Any]
         raise RimrError(f"{path}: not a rimr dataset manifest (format {data.get('format')!r})"
                         if isinstance(data, dict) else f"{path}: not a rimr dataset manifest")
     if data.get("schema_version") != SCHEMA_VERSION:
-        raise RimrError(f"{path}: schema_version {data.get('schema_version')!r}, this reader "
-                        f"reads {SCHEMA_VERSION}")
+        raise RimrError(f"{path}: {_version_message(data.get('schema_version'))}")
     shards = data.get("shards")
     if not isinstance(shards, list):
         raise RimrError(f"{path}: 'shards' must be a list")
@@ -322,11 +297,15 @@ class ShardDataset:
     def shard_files(self) -> list[Path]:
         return [self.root / s.file for s in self._shards]
 
+    def shard_samples(self, shard: int) -> int:
+        """How many samples shard number `shard` (in this dataset's order) holds."""
+        return self._shards[shard].num_samples
+
     @property
     def rig(self):
         """The rig of the data (`Rig.from_json` of the shard attribute)."""
         if self._rig is None:
-            from rimr.simulator.rig import Rig
+            from rimr.simulator.radar.rig import Rig
             self._rig = Rig.from_json(self.attrs["rig"], source=f"{self.shard_files[0]} attrs rig")
         return self._rig
 
@@ -448,11 +427,18 @@ def check_shard(path: Path, expected_sha256: str | None, verify: str) -> dict[st
         raise RimrError(f"{path}: not a readable HDF5 shard ({exc})") from None
     version = attrs.get("schema_version")
     if version is None or int(version) != SCHEMA_VERSION:
-        shown = "missing" if version is None else int(version)
-        raise RimrError(f"{path}: schema_version {shown}, this reader reads {SCHEMA_VERSION}")
+        raise RimrError(f"{path}: {_version_message(None if version is None else int(version))}")
     if "rig" not in attrs:
         raise RimrError(f"{path}: shard has no 'rig' attribute")
     return attrs
+
+
+def _version_message(version) -> str:
+    if version == 1:
+        return ("schema_version 1: written by the power-lobe radar model of rimr 0.1, whose IF levels "
+                "depended on the ray density; this reader reads 2 (coherent SBR-PO, docs/physics.md). "
+                "Regenerate the dataset with the same `rimr-sim generate` command")
+    return f"schema_version {version if version is not None else 'missing'}, this reader reads {SCHEMA_VERSION}"
 
 
 def open_dataset(root: str | Path, verify: str = "checksum", allow_partial: bool = False) -> ShardDataset:

@@ -12,6 +12,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
+
+from rimr.dataset.processing import azimuth_sines, radar_cube, range_axis_m
+from rimr.dataset.shards import open_dataset
+from rimr.simulator.files import atomic_file, write_text
 
 #: the paper's Table I (its own data)
 PAPER_TABLE_I = [
@@ -80,13 +85,6 @@ def table_ii(metrics: dict, experiment: str, voxel_m: str, threshold_m: str) -> 
 def stage1_figure(data: Path, pred: Path, path: Path, max_columns: int = 4, split: str = "test") -> Path | None:
     """Radar input (top view: azimuth x range, max over elevation) | Stage-1 output | ground truth, one
     column per test view, like the paper's Fig. of Stage 1 results."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from rimr.dataset.processing import azimuth_sines, radar_cube, range_axis_m
-    from rimr.dataset.shards import open_dataset
-
     ds, pr = open_dataset(data, verify="quick"), open_dataset(pred, verify="quick")
     idx = ds.indices(split) if ds.split is not None else np.arange(len(ds))
     if len(idx) == 0:
@@ -103,7 +101,8 @@ def stage1_figure(data: Path, pred: Path, path: Path, max_columns: int = 4, spli
                 break
         if len(cols) >= max_columns:
             break
-    fig, axes = plt.subplots(3, len(cols), figsize=(3.2 * len(cols), 8.4), squeeze=False)
+    fig = Figure(figsize=(3.2 * len(cols), 8.4))
+    axes = fig.subplots(3, len(cols), squeeze=False)
     for c, (i, v) in enumerate(cols):
         x = ds.read(i, ["radar/if"], view=v)["radar/if"]
         cube = radar_cube(x, rig)  # Az El R
@@ -126,18 +125,22 @@ def stage1_figure(data: Path, pred: Path, path: Path, max_columns: int = 4, spli
             axes[r, c].set_yticks([])
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     return path
 
 
 def write_report(out: Path, *, experiment: str, scale: str, command: str, revision: str, steps: dict,
                  eval1: dict, eval2: dict, figures: dict[str, list[Path]], machine: str,
+                 libraries: dict[str, str] | None = None, pinning: str = "",
                  voxel_m: str = "0.1", threshold_m: str = "0.05") -> Path:
-    """Write out/report.md from the evaluation results and figure paths."""
+    """Write out/report.md from the evaluation results and figure paths; `libraries` are the versions
+    the results depend on and `pinning` says how they compare with constraints.txt."""
     total = sum(s.get("seconds", 0.0) for s in steps.values())
+    versions = ", ".join(f"{k} {v}" for k, v in (libraries or {}).items()) or "not recorded"
     lines = [f"# rimr reproduction: {experiment}, scale {scale}", "",
              f"- command: `{command}`", f"- code revision: `{revision}`", f"- machine: {machine}",
+             f"- libraries: {versions}" + (f" ({pinning})" if pinning else ""),
              f"- total time: {total / 60:.1f} min", "",
              "## Table I: Stage 1 (radar cube -> depth image)", "",
              f"Test views: {eval1.get('count', 'n/a')}. Our rows: median (mean).", "",
@@ -158,11 +161,7 @@ def write_report(out: Path, *, experiment: str, scale: str, command: str, revisi
     for name, s in steps.items():
         lines.append(f"| {name} | {s.get('seconds', 0.0):.1f} | {'yes' if s.get('skipped') else 'no'} | "
                      f"{str(s.get('revision', 'not recorded'))[:12]} |")
-    path = out / "report.md"
-    tmp = path.with_name("report.md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
-    return path
+    return write_text(out / "report.md", "\n".join(lines) + "\n")
 
 
 def load_json(path: Path) -> dict:

@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from .backends import RayCaster, get_backend
+from .trace.backends import RayCaster, get_backend
 from .errors import RimrError
 from .geometry import transform_points
-from .rig import Rig
-from .scene import Scene, SceneObject
+from .radar.rig import Rig
+from .scene.scene import Scene, SceneObject
 
 
 def pixel_rays(intrinsics: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -42,7 +42,7 @@ def render_depth(scene: Scene, rig: Rig, sensor_to_world: np.ndarray, object_ids
     object occludes).
     """
     ids = scene.target_ids if object_ids is None else tuple(int(i) for i in object_ids)
-    caster = backend if hasattr(backend, "intersect") else depth_caster(scene, backend, ids)
+    caster = backend if isinstance(backend, RayCaster) else depth_caster(scene, backend, ids)
     cam = rig.camera
     rays = pixel_rays(cam.intrinsics, cam.height, cam.width).reshape(-1, 3)  # HW 3, z = 1
     norm = np.linalg.norm(rays, axis=1)

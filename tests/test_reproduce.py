@@ -23,6 +23,10 @@ def test_reproduce_smoke_end_to_end(smoke_run):
     out = smoke_run
     report = (out / "report.md").read_text()
     assert "## Table I" in report and "## Table II" in report
+    import torch
+    libs = re.search(r"^- libraries: (.*)$", report, re.M).group(1)
+    assert f"torch {torch.__version__}" in libs and f"numpy {np.__version__}" in libs and "embreex " in libs
+    assert libs.endswith("(as pinned in constraints.txt)") or "(differ from constraints.txt: " in libs
     # our rows and the paper's rows are in both tables
     # (4 training steps: the model's values may be n/a when it predicts no surface yet)
     row = re.search(r"^\| rimr 3DRIMR-Cars \|(.*)\|$", report, re.M)
@@ -32,10 +36,32 @@ def test_reproduce_smoke_end_to_end(smoke_run):
         assert label in report
     figures = re.findall(r"!\[[^]]*\]\(([^)]+)\)", report)
     assert any("stage1.png" in f for f in figures) and len(figures) >= 2
+    from PIL import Image
     for f in figures:
-        assert (out / f).stat().st_size > 10_000
+        image = np.asarray(Image.open(out / f).convert("RGB")).astype(int)
+        # stage1.png: 4 columns of 3.2 x 8.4 in at 90 dpi; a cloud figure: 7.2 x 8 in at 80 dpi
+        assert image.shape == ((756, 1152, 3) if f.endswith("stage1.png") else (640, 576, 3)), f
+        assert np.count_nonzero(image.max(-1) - image.min(-1) > 60) > 1000, f  # coloured plots, not blank
     metrics = json.loads((out / "eval2" / "metrics.json").read_text())
     assert {"3drimr", "dpn", "cln", "fold", "coarse_input"} <= set(metrics)
+    # what the plan made: 8 cars x 2 orientations, half of them for testing, 4 views each
+    from rimr.dataset.shards import open_dataset
+    data = open_dataset(out / "data")
+    assert len(data) == 16 and list(data.split).count("test") == 8
+    eval1 = json.loads((out / "eval1" / "metrics.json").read_text())
+    assert f"Test views: {eval1['count']}." in report and 0 < eval1["count"] <= 16  # eval_max_views
+    assert metrics["coarse_input"]["count"] == 8 and metrics["3drimr"]["output_points"] == 256
+    # the report's Table II is the metrics file, and the coarse input's Chamfer, recomputed here from
+    # the prediction folder's test items, is the one evaluate wrote
+    c = metrics["coarse_input"]
+    assert (f"| coarse input (union of 4 views) | {c['chamfer_m']['mean']:.4f} | {c['chamfer_m']['std']:.4f} | "
+            f"{c['iou']['0.1']:.4f} |") in report
+    from rimr.dataset.stage2 import Stage2Dataset
+    chamfer = []
+    for item in Stage2Dataset(out / "pred1", split="test", n_points=256, sampling="fps", seed=0):
+        d = torch.cdist(item["coarse"].double(), item["gt"].double())
+        chamfer.append(float(d.min(1).values.mean() + d.min(0).values.mean()))
+    assert c["chamfer_m"]["mean"] == pytest.approx(np.mean(chamfer), rel=1e-5)
     state = json.loads((out / "steps.json").read_text())
     assert all(s.get("finished") for s in state.values())
 
@@ -50,7 +76,7 @@ def test_reproduce_smoke_end_to_end(smoke_run):
 
 
 def test_unknown_plan_lists_what_exists():
-    with pytest.raises(KeyError, match="cars/smoke"):
+    with pytest.raises(KeyError, match="unknown reproduction plan preset .cars-huge.; presets: cars-paper, cars-small, cars-smoke"):
         load_plan("cars", "huge")
 
 
@@ -58,7 +84,7 @@ def _constant_depth_stage1(src, dst, depth_m):
     """A Stage-1 checkpoint whose generator predicts `depth_m` at every pixel: a model with a known answer."""
     import torch
 
-    from rimr.models.trainer import load_checkpoint
+    from rimr.models.stages import load_checkpoint
 
     ckpt = load_checkpoint(src)
     g = ckpt["models"]["G"]
@@ -94,7 +120,11 @@ def test_reconstruct_from_captures_and_dataset(tmp_path, smoke_run):
              prog_name="rimr", standalone_mode=False)
     pts, _ = read_ply(tmp_path / "a.ply")
     assert pts.shape == (256, 3) and np.all(np.isfinite(pts))
-    assert (tmp_path / "a.png").stat().st_size > 10_000
+    from PIL import Image
+    preview = np.asarray(Image.open(tmp_path / "a.png").convert("RGB")).astype(int)
+    assert preview.shape == (576, 1080, 3)  # 12 x 6.4 in at 90 dpi: four depth views over two clouds
+    depth_row = preview[:288]
+    assert np.count_nonzero(depth_row.max(-1) - depth_row.min(-1) > 60) > 5000  # the 5 m planes, coloured
     for name in ("b.ply", "c.ply"):  # same input twice: same bytes
         cli.main(args=args + ["--input", str(out / "data"), "--sample", "3", "--out", str(tmp_path / name)],
                  prog_name="rimr", standalone_mode=False)

@@ -3,12 +3,16 @@ import numpy as np
 import pytest
 import torch
 
-from rimr.models.config import ConfigError, load_config
+from rimr.models.config import ConfigError
+from rimr.models.stages import load_config
 from rimr.models.pointcloud_io import read_ply, write_ply
-from rimr.models.stage2 import VARIANTS, PointNetEncoder, build_networks, get_variant
-from rimr.models.stage2_task import BoxCloudDataset, make_task
+from rimr.models.stage2_networks import VARIANTS, PointNetEncoder, build_networks, get_variant
+from rimr.models.stage2_task import Stage2Task
 from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
+
+from box_clouds import BoxCloudDataset
+from tiny_datasets import write_box_dataset
 
 TINY = ["task.n_points=64", "task.m_points=64", "task.mlp1=[16, 32]", "task.mlp2=[32, 64]",
         "task.fc_hidden=[64, 64]", "task.d_hidden=32", "task.fold_coarse_points=8", "task.fold_grid=2", "task.fold_hidden=[32, 32]",
@@ -49,7 +53,7 @@ def test_encoder_is_permutation_invariant():
 
 @pytest.mark.parametrize("variant", ["3drimr", "fold"])
 def test_canonical_yaw_makes_the_generator_turn_with_its_input(variant):
-    from rimr.models.stage2 import canonical_yaw
+    from rimr.models.stage2_networks import canonical_yaw
     torch.manual_seed(0)
     x = torch.randn(3, 200, 3) * torch.tensor([2.0, 0.8, 0.5])  # car-like footprints, long along x
     x[:, :30, 0] += 2.5  # one end heavier: the sign of the axis is defined
@@ -93,17 +97,30 @@ def test_variant_registry_and_config_checks():
         tiny_config("fold", "task.fold_grid=0")
 
 
+def brute_chamfer(a, b):
+    """Mean nearest-neighbour distance a->b plus b->a per cloud, from the full distance matrix."""
+    d = torch.cdist(a.double(), b.double())  # B n m
+    return d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)
+
+
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_one_training_step_per_variant(tmp_path, variant):
-    tr = Trainer(tiny_config(variant), tiny_data(), tmp_path, make_task)
+    cfg = tiny_config(variant)
+    tr = Trainer(cfg, tiny_data(), tmp_path, Stage2Task)
     before = {k: params(v) for k, v in tr.bare.items()}
-    losses = tr.fit(max_steps=1)
+    data = tiny_data()
+    batch = {k: torch.stack([data[i][k] for i in range(4)]) for k in ("coarse", "gt")}
+    with torch.no_grad():  # G before the step, in training mode as the step sees it
+        tr.bare["G"].train()
+        expected = cfg.task.chamfer_weight * brute_chamfer(tr.bare["G"](batch["coarse"])["points"], batch["gt"])
+    losses = tr.train_step(batch)
     assert all(np.isfinite(v) for v in losses.values())
     v = VARIANTS[variant]
     assert ("G_gan" in losses) == v.adversarial and ("D_total" in losses) == v.adversarial
     assert ("G_iou" in losses) == v.iou_loss
     assert ("G_chamfer_coarse" in losses) == (v.decoder == "folding")
-    assert losses["G_chamfer"] > 0
+    # the logged term is the weighted Chamfer distance of the batch's predictions
+    assert losses["G_chamfer"] == pytest.approx(float(expected.mean()), rel=1e-5)
     for name, net in tr.bare.items():
         assert not torch.equal(before[name], params(net)), f"{name} did not change"
     assert set(tr.bare) == ({"G", "D"} if v.adversarial else {"G"})
@@ -112,7 +129,7 @@ def test_one_training_step_per_variant(tmp_path, variant):
 def test_seed_reproduces_and_differs(tmp_path):
     runs = []
     for i, seed in enumerate((7, 7, 8)):
-        tr = Trainer(tiny_config("3drimr", f"train.seed={seed}"), tiny_data(), tmp_path / str(i), make_task)
+        tr = Trainer(tiny_config("3drimr", f"train.seed={seed}"), tiny_data(), tmp_path / str(i), Stage2Task)
         tr.fit(max_steps=3)
         runs.append(params(tr.bare["G"]))
     assert torch.equal(runs[0], runs[1])
@@ -121,11 +138,11 @@ def test_seed_reproduces_and_differs(tmp_path):
 
 def test_resume_continues_identically(tmp_path):
     data = tiny_data(12)  # 3 batches per epoch: the resume lands mid-epoch
-    straight = Trainer(tiny_config("3drimr"), data, tmp_path / "a", make_task)
+    straight = Trainer(tiny_config("3drimr"), data, tmp_path / "a", Stage2Task)
     straight.fit(max_steps=5)
-    first = Trainer(tiny_config("3drimr"), data, tmp_path / "b", make_task)
+    first = Trainer(tiny_config("3drimr"), data, tmp_path / "b", Stage2Task)
     first.fit(max_steps=2)
-    resumed = Trainer(tiny_config("3drimr"), data, tmp_path / "b", make_task)
+    resumed = Trainer(tiny_config("3drimr"), data, tmp_path / "b", Stage2Task)
     resumed.resume()
     assert resumed.step == 2
     resumed.fit(max_steps=5)
@@ -134,7 +151,7 @@ def test_resume_continues_identically(tmp_path):
 
 
 def test_snapshot_is_an_image(tmp_path):
-    tr = Trainer(tiny_config("fold", "train.image_every=1"), tiny_data(), tmp_path, make_task)
+    tr = Trainer(tiny_config("fold", "train.image_every=1"), tiny_data(), tmp_path, Stage2Task)
     tr.fit(max_steps=1)
     img = tr.task.snapshot()
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
@@ -148,8 +165,7 @@ def test_synthetic_items_are_deterministic_and_shaped():
     assert not torch.equal(tiny_data()[4]["gt"], a["gt"])
 
 
-def test_ply_round_trip_and_independent_reader(tmp_path):
-    import trimesh
+def test_ply_round_trip_and_the_written_bytes(tmp_path):
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(123, 3)).astype(np.float32)
     cols = rng.integers(0, 256, size=(123, 3)).astype(np.uint8)
@@ -158,63 +174,48 @@ def test_ply_round_trip_and_independent_reader(tmp_path):
     assert np.array_equal(got, pts) and np.array_equal(got_cols, cols)
     got, none = read_ply(write_ply(tmp_path / "d.ply", pts))
     assert np.array_equal(got, pts) and none is None
-    cloud = trimesh.load(tmp_path / "d.ply")  # another PLY reader agrees on the bytes
-    assert np.allclose(np.asarray(cloud.vertices), pts)
-    header = (tmp_path / "c.ply").read_bytes()[:200]
-    assert header.startswith(b"ply\nformat binary_little_endian 1.0\n")
+    # the bytes, parsed by hand: the header MeshLab and Open3D expect, then x y z r g b records
+    data = path.read_bytes()
+    header, body = data.split(b"end_header\n", 1)
+    assert header.decode().splitlines() == ["ply", "format binary_little_endian 1.0", "comment rimr test",
+                                            "element vertex 123", "property float x", "property float y",
+                                            "property float z", "property uchar red", "property uchar green",
+                                            "property uchar blue"]
+    rec = np.frombuffer(body, dtype=[("p", "<f4", 3), ("c", "u1", 3)])
+    assert np.array_equal(rec["p"], pts) and np.array_equal(rec["c"], cols)
+
+
+def test_ply_reader_takes_what_other_programs_write(tmp_path):
+    ascii_cloud = tmp_path / "ascii.ply"
+    ascii_cloud.write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
+                           "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+                           "end_header\n1.5 2 3 10 20 30\n-4 5 6.25 40 50 60\n")
+    pts, cols = read_ply(ascii_cloud)
+    assert np.array_equal(pts, [[1.5, 2, 3], [-4, 5, 6.25]]) and np.array_equal(cols, [[10, 20, 30], [40, 50, 60]])
+    mesh = tmp_path / "mesh.ply"
+    mesh.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                    "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    pts, cols = read_ply(mesh)
+    assert np.array_equal(pts, [[0, 0, 0], [1, 0, 0], [0, 1, 0]]) and cols is None
 
 
 def test_ply_reader_rejects_bad_files(tmp_path):
     bad = tmp_path / "bad.ply"
     bad.write_bytes(b"not a ply")
-    with pytest.raises(RimrError, match="not a PLY"):
+    with pytest.raises(RimrError, match=r"bad.ply: not a readable PLY file"):
         read_ply(bad)
     good = write_ply(tmp_path / "t.ply", np.zeros((10, 3)))
     bad.write_bytes(good.read_bytes()[:-7])
-    with pytest.raises(RimrError, match="truncated"):
+    with pytest.raises(RimrError, match=r"bad.ply: not a readable PLY file \(ValueError: PLY is unexpected length"):
         read_ply(bad)
-
-
-# ------------------------------------------------------------------ a tiny dataset in the shard format
-def write_box_dataset(root, n_samples=8, gt_points=200, width=48, height=36, seed=0):
-    """Car-sized boxes seen by the rig's four views: z-buffered depth images of dense surface samples,
-    GT surface points, boxes; written with the project's shard writer so Stage2Dataset reads it."""
-    from rimr.dataset.backproject import points_to_depth
-    from rimr.dataset.shards import write_manifest, write_shard
-    from rimr.models.stage2_task import _box_surface
-    from rimr.simulator.geometry import invert_pose, transform_points
-    from rimr.simulator.rig import load_rig
-
-    rig = load_rig("3drimr-2snap", {"camera": {"width": width, "height": height}})
-    poses = rig.views.poses()  # V 4 4
-    k = rig.camera.intrinsics
-    rng = np.random.default_rng(seed)
-    depth = np.zeros((n_samples, len(poses), height, width), np.float32)
-    gts, boxes = [], []
-    for s in range(n_samples):
-        dims, yaw = rng.uniform([3.5, 1.5, 1.2], [5.0, 2.0, 1.8]), rng.uniform(-np.pi, np.pi)
-        c, sn = np.cos(yaw), np.sin(yaw)
-        rot = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]])
-        centre = np.array([0.0, 0.0, dims[2] / 2])
-        gts.append(_box_surface(rng, dims, gt_points) @ rot.T + centre)
-        dense = _box_surface(rng, dims, 40000) @ rot.T + centre
-        for v, pose in enumerate(poses):
-            depth[s, v] = points_to_depth(transform_points(invert_pose(pose), dense), k, height, width)
-        boxes.append([*centre, *dims, yaw])
-    arrays = {"camera/depth": depth, "camera/intrinsics": k.astype(np.float32),
-              "pose/sensor_to_world": np.tile(poses.astype(np.float32), (n_samples, 1, 1, 1)),
-              "object/points": np.array(gts, np.float32), "object/box": np.array(boxes, np.float32)}
-    root.mkdir(parents=True, exist_ok=True)
-    sha = write_shard(root / "shard-00000.h5", arrays, {"rig": rig.to_json(), "scene": {}, "generator": {}})
-    split = ["train"] * (n_samples - 2) + ["test"] * 2
-    write_manifest(root, [{"file": "shard-00000.h5", "num_samples": n_samples, "sha256": sha}],
-                   config_hash="test", split=split, extra={"expected_shards": [0]})
-    return root
+    with pytest.raises(RimrError, match=r"missing.ply: PLY file not found"):
+        read_ply(tmp_path / "missing.ply")
 
 
 def test_stage2_dataset_coarse_cloud_lies_on_the_box(tmp_path):
     from rimr.dataset.stage2 import Stage2Dataset
-    ds = Stage2Dataset(write_box_dataset(tmp_path / "d"), split="train", n_points=128, seed=0)
+    ds = Stage2Dataset(write_box_dataset(tmp_path / "d"), split="train", n_points=128, seed=0, center="box")
     item = ds[0]
     assert item["coarse"].shape == (128, 3) and item["gt"].shape == (200, 3)
     # the union of the four views back-projects onto the box surface: distance of each coarse point to
@@ -294,8 +295,19 @@ def test_cli_train_predict_evaluate_end_to_end(tmp_path):
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     for name in ("3drimr", "fold", "coarse_input"):
         m = metrics[name]
-        assert m["count"] == 2 and m["chamfer_m"]["mean"] > 0 and "std" in m["chamfer_m"]
+        assert m["count"] == 2 and "std" in m["chamfer_m"]
         assert set(m["iou"]) == {"0.05", "0.1", "0.2"} and set(m["fscore"]) == {"0.02", "0.05", "0.1"}
+    # the numbers, recomputed here: the 3drimr row from the PLY files `predict` wrote for the same
+    # checkpoint and split, the coarse input from the items the evaluation read
+    per_sample = [float(brute_chamfer(torch.from_numpy(read_ply(p)[0])[None],
+                                      torch.from_numpy(read_ply(p.with_name(p.stem + "-gt.ply"))[0])[None]))
+                  for p in plys]
+    assert metrics["3drimr"]["chamfer_m"]["mean"] == pytest.approx(np.mean(per_sample), rel=1e-4)
+    from rimr.dataset.stage2 import Stage2Dataset
+    items = Stage2Dataset(data, split="test", n_points=64, sampling="fps", seed=0)
+    coarse = [float(brute_chamfer(it["coarse"][None], it["gt"][None])) for it in items]
+    assert metrics["coarse_input"]["chamfer_m"]["mean"] == pytest.approx(np.mean(coarse), rel=1e-5)
+    assert metrics["coarse_input"]["chamfer_m"]["std"] == pytest.approx(np.std(coarse), rel=1e-4)
     assert "| coarse_input |" in res.output and "3DRIMR cars" in res.output
     assert metrics["fold"]["output_points"] == 32 and metrics["3drimr"]["output_points"] == 64
     res = runner.invoke(cli, ["evaluate", "stage2", "--checkpoint", ckpts[1], "--data", str(data),

@@ -1,5 +1,6 @@
-"""Radar tracer against known answers: ranges, specular falloff, corner reflector, ground ghost,
-occlusion, ray-density invariance, determinism; scenario presets."""
+"""Radar tracer mechanics: presets, fan, determinism and threads, occlusion, incoherent power,
+image theory, scenarios. The coherent known answers (plates, spheres, corners, ground, glass) are in
+test_scattering.py."""
 import math
 
 import numpy as np
@@ -7,14 +8,16 @@ import pytest
 
 from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import look_at, transform_points
-from rimr.simulator.rig import load_rig
-from rimr.simulator.scene import Scene, SceneObject, box_part, make_ground, quad_part
-from rimr.simulator.tracer import TraceSettings, ray_fan, speckle_phase, trace_paths, trace_settings
+from rimr.simulator.radar.paths import KIND_DIFFUSE, KIND_EDGE, KIND_PO
+from rimr.simulator.radar.rig import load_rig
+from rimr.simulator.scene.scene import Scene, SceneObject, box_part, make_ground, quad_part
+from rimr.simulator.trace.tracer import (TraceSettings, fan_bands, scattering_model, sweep_centre_frequency_hz,
+                                         trace_paths, trace_settings)
 
 RIG = load_rig("iwr6843isk")
 EYE = np.array([0.0, 0.0, 1.0])
 POSE = look_at(EYE, [10.0, 0.0, 1.0])  # boresight along world +x
-NARROW = TraceSettings(angular_step_deg=0.1, az_fov_deg=(-15, 15), el_fov_deg=(-15, 15), power_floor_db=None)
+NARROW = TraceSettings(angular_step_deg=0.1, az_fov_deg=(-15, 15), el_fov_deg=(-15, 15), prune_db=None, edges=False)
 
 
 def _rot_z(deg):
@@ -32,173 +35,145 @@ def plate(oid, dist, size, yaw_deg=0.0, material="metal", height=1.0):
     return SceneObject(oid, f"plate{oid}", (quad_part("plate", corners, material),), pose)
 
 
-def trihedral(oid, dist, edge, yaw_deg):
-    """Trihedral corner reflector, symmetry axis toward the radar, then turned by yaw about z."""
-    a = edge
+def coherent(paths):
+    """The paths' sum at the sweep centre for the array's phase centre."""
+    k = 2 * math.pi * sweep_centre_frequency_hz(RIG) / 299_792_458.0
+    length = np.linalg.norm(paths.first_m, axis=1) + paths.interior_m + np.linalg.norm(paths.last_m, axis=1)
+    return np.sum(paths.amplitude * np.exp(1j * k * length))
+
+
+def test_tilted_plate_is_at_least_20_db_weaker():
+    facing = abs(coherent(trace_paths(Scene((plate(0, 4.0, 0.5),)), RIG, POSE, NARROW)))
+    tilted = abs(coherent(trace_paths(Scene((plate(0, 4.0, 0.5, yaw_deg=30.0),)), RIG, POSE, NARROW)))
+    assert tilted > 0 and 20 * math.log10(facing / tilted) >= 20.0
+
+
+def test_corner_reflector_returns_strongly_off_normal():
+    """Turned 15 degrees, a square trihedral's triple bounce drops as image-theory PO says (a few
+    dB: its 3 dB beamwidth is about 30 degrees) and stays far above a plate of its aperture."""
+    import po_reference as ref
+    a = 0.1
     parts = (quad_part("xy", [[0, 0, 0], [a, 0, 0], [a, a, 0], [0, a, 0]], "metal"),
              quad_part("yz", [[0, 0, 0], [0, a, 0], [0, a, a], [0, 0, a]], "metal"),
              quad_part("zx", [[0, 0, 0], [0, 0, a], [a, 0, a], [a, 0, 0]], "metal"))
     u, v = np.ones(3) / math.sqrt(3), np.array([-1.0, 0, 0])
     k = np.cross(u, v)
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    rot = np.eye(3) + kx + kx @ kx * ((1 - u @ v) / (k @ k))  # Rodrigues: u -> v
-    pose = np.eye(4)
-    pose[:3, :3] = _rot_z(yaw_deg) @ rot
-    pose[:3, 3] = [dist, 0, 1.0]
-    return SceneObject(oid, "trihedral", parts, pose)
+    rot = np.eye(3) + kx + kx @ kx * ((1 - u @ v) / (k @ k))
+
+    def corner(yaw):
+        pose = np.eye(4)
+        pose[:3, :3] = _rot_z(yaw) @ rot
+        pose[:3, 3] = [4.0, 0, 1.0]
+        return SceneObject(0, "trihedral", parts, pose)
+
+    def drop(peaks):
+        return 20 * math.log10(peaks[0] / peaks[1])
+    faces = [[transform_points(corner(y).pose, p.vertices) for p in parts] for y in (0.0, 15.0)]
+    want = drop([ref.range_peak(ref.corner_paths(RIG, POSE, f, 3, n=300), RIG) for f in faces])
+    traced = [trace_paths(Scene((corner(y),)), RIG, POSE, NARROW) for y in (0.0, 15.0)]
+    got = drop([ref.range_peak(p.select(p.bounces == 3), RIG) for p in traced])
+    assert 1.0 < want < 6.0 and abs(got - want) < 1.0, (got, want)
+    flat = trace_paths(Scene((plate(0, 4.0, 0.13, yaw_deg=15.0),)), RIG, POSE, NARROW)
+    assert 20 * math.log10(ref.range_peak(traced[1], RIG) / ref.range_peak(flat, RIG)) > 20.0
 
 
-def total_power(paths, mask=None):
-    p = np.abs(paths.amplitude) ** 2
-    return float(p.sum() if mask is None else p[mask].sum())
-
-
-def lengths(paths):
-    return np.linalg.norm(paths.first_m, axis=1) + paths.interior_m + np.linalg.norm(paths.last_m, axis=1)
-
-
-def range_profile(paths, n_fft=1024):
-    from rimr.dataset.processing import range_axis_m, range_fft
-    from rimr.simulator.signal import synthesize_if
-    x = synthesize_if(paths, RIG)
-    return range_axis_m(RIG, n_fft), np.abs(range_fft(x, n_fft=n_fft)).mean(axis=0)
-
-
-def test_plate_returns_at_its_range_in_the_radar_data():
-    paths = trace_paths(Scene((plate(0, 4.0, 0.5),)), RIG, POSE, NARROW)
-    assert len(paths) > 100 and np.all(paths.bounces == 1)
-    p = np.abs(paths.amplitude) ** 2
-    assert abs((p * lengths(paths) / 2).sum() / p.sum() - 4.0) < 0.005
-    axis, prof = range_profile(paths)
-    bin_m = RIG.chirp.range_resolution_m
-    assert abs(axis[np.argmax(prof)] - 4.0) < bin_m / 4
-
-
-def test_tilted_plate_is_at_least_20_db_weaker():
-    facing = total_power(trace_paths(Scene((plate(0, 4.0, 0.5),)), RIG, POSE, NARROW))
-    tilted = total_power(trace_paths(Scene((plate(0, 4.0, 0.5, yaw_deg=30.0),)), RIG, POSE, NARROW))
-    assert tilted > 0  # the weak diffuse part is still there
-    assert 10 * math.log10(facing / tilted) >= 20.0
-
-
-def test_corner_reflector_returns_strongly_off_normal():
-    on_axis = trace_paths(Scene((trihedral(0, 4.0, 0.3, 0.0),)), RIG, POSE, NARROW)
-    off = trace_paths(Scene((trihedral(0, 4.0, 0.3, 20.0),)), RIG, POSE, NARROW)
-    # a plate of the trihedral's projected aperture, turned by the same 20 degrees
-    flat = trace_paths(Scene((plate(0, 4.0, 0.39, yaw_deg=20.0),)), RIG, POSE, NARROW)
-    assert 10 * math.log10(total_power(on_axis) / total_power(off)) < 3.0
-    assert 10 * math.log10(total_power(off) / total_power(flat)) > 20.0
-    # the strength comes from triple bounces, and they come back at the corner's range
-    assert total_power(off, off.bounces == 3) > 0.9 * total_power(off)
-
-
-def test_box_on_ground_shows_double_bounce_ghost_at_the_crease_range():
-    h, d = 1.25, 3.0  # radar height; distance from the radar to the box's front face
-    pose = look_at([5.0, 0, h], [0, 0, h])
-    box = SceneObject(0, "box", (box_part("body", (4.0, 1.8, 1.4), "metal", (0, 0, 0.7)),))
-    settings = TraceSettings(angular_step_deg=0.1, az_fov_deg=(-25, 25), el_fov_deg=(-30, 25))
-    with_ground = trace_paths(Scene((box, make_ground(1000, "asphalt", (24, 24)))), RIG, pose, settings)
-    alone = trace_paths(Scene((box,)), RIG, pose, settings)
-    direct = with_ground.bounces == 1
-    ghost = with_ground.bounces == 2
-    p = np.abs(with_ground.amplitude) ** 2
-    first_z = transform_points(pose, with_ground.first_m)[:, 2]
-    last_z = transform_points(pose, with_ground.last_m)[:, 2]
-    # every double bounce touches the ground once
-    assert np.all(np.minimum(np.abs(first_z[ghost]), np.abs(last_z[ghost])) < 1e-3)
-    ghost_range = (p[ghost] * lengths(with_ground)[ghost] / 2).sum() / p[ghost].sum()
-    crease = math.hypot(d, h)  # a dihedral's double bounce comes back from its crease
-    assert abs(ghost_range - crease) < 0.03
-    face = (p[direct & (with_ground.object_id == 0)] * lengths(with_ground)[direct & (with_ground.object_id == 0)]
-            / 2).sum() / p[direct & (with_ground.object_id == 0)].sum()
-    assert abs(face - d) < 0.01 and ghost_range > face + 0.2
-    assert total_power(alone, alone.bounces > 1) == 0  # a convex box alone has no multipath
-    axis, prof = range_profile(with_ground)
-    _, prof_alone = range_profile(alone)
-    i = np.argmin(np.abs(axis - crease))
-    window = slice(i - 3, i + 4)
-    assert 20 * np.log10(prof[window].max() / prof.max()) > -30.0  # a clear ghost peak
-    assert 20 * np.log10(prof_alone[window].max() / prof_alone.max()) < -45.0  # absent without ground
+def test_large_metal_plate_returns_like_its_image_source():
+    """A mirror much larger than its Fresnel zone sends back what a radar at its mirror image
+    (distance 2d) would receive: Friis, Pt Gt Gr lambda^2 / ((4 pi)^2 (2d)^2)."""
+    d = 3.0
+    settings = TraceSettings(angular_step_deg=0.2, az_fov_deg=(-35, 35), el_fov_deg=(-35, 35), edges=False,
+                             diffuse=False)
+    paths = trace_paths(Scene((plate(0, d, 4.0),)), RIG, POSE, settings)
+    a = RIG.antenna
+    g = 10 ** ((a.tx_gain_dbi + a.rx_gain_dbi) / 10)
+    lam = 299_792_458.0 / sweep_centre_frequency_hz(RIG)
+    expected = RIG.receiver.tx_power_w * g * lam ** 2 / ((4 * math.pi) ** 2 * (2 * d) ** 2)
+    # the plate's edges add their own (far weaker) returns; the Fresnel zone is a few cm wide
+    assert abs(10 * math.log10(abs(coherent(paths)) ** 2 / expected)) < 0.5
 
 
 def test_occluded_object_is_not_seen():
     blocker = plate(1, 3.0, 2.0)
     hidden = plate(0, 5.0, 0.5)
     paths = trace_paths(Scene((hidden, blocker)), RIG, POSE, NARROW)
-    assert np.any(paths.object_id == 1)
-    assert not np.any(paths.object_id == 0)
-    seen = trace_paths(Scene((hidden,)), RIG, POSE, NARROW)
-    assert np.any(seen.object_id == 0)
+    assert np.any(paths.object_id == 1) and not np.any(paths.object_id == 0)
+    assert np.any(trace_paths(Scene((hidden,)), RIG, POSE, NARROW).object_id == 0)
 
 
-def test_total_power_does_not_depend_on_ray_density():
-    scene = Scene((plate(0, 4.0, 0.5, yaw_deg=30.0, material="concrete"),))
-    powers = [total_power(trace_paths(scene, RIG, POSE, TraceSettings(
-        angular_step_deg=step, az_fov_deg=(-15, 15), el_fov_deg=(-15, 15), power_floor_db=None)))
-        for step in (0.2, 0.1)]
-    assert abs(powers[0] / powers[1] - 1) < 0.01
+def test_diffuse_power_does_not_depend_on_ray_density():
+    scene = Scene((plate(0, 4.0, 0.5, yaw_deg=30.0, material="concrete"),), speckle_seed=5)
+    powers = []
+    for step in (0.4, 0.2, 0.1):
+        paths = trace_paths(scene, RIG, POSE, TraceSettings(angular_step_deg=step, az_fov_deg=(-15, 15),
+                                                            el_fov_deg=(-15, 15), prune_db=None, edges=False))
+        diffuse = (paths.kind & KIND_DIFFUSE) != 0
+        powers.append(np.sum(np.abs(paths.amplitude[diffuse]) ** 2))
+    assert max(powers) / min(powers) < 1.05, powers
 
 
-def test_ray_fan_covers_the_field_of_view_solid_angle():
-    s = TraceSettings(angular_step_deg=1.0, az_fov_deg=(-60, 60), el_fov_deg=(-40, 40))
-    dirs, omega = ray_fan(s)
-    expected = math.radians(120) * (math.sin(math.radians(40)) * 2)
-    assert abs(omega.sum() - expected) < 1e-9
-    assert np.allclose(np.linalg.norm(dirs, axis=1), 1.0)
-    assert np.all(np.abs(np.degrees(np.arcsin(-dirs[:, 1]))) <= 40 + 1e-9)
+def test_fan_covers_the_field_of_view_and_reaches_the_radars_foot():
+    s = TraceSettings(angular_step_deg=1.0)
+    bands = fan_bands(s)
+    assert [round(math.degrees(b.el0)) for b in bands] == [-90, -25]
+    omega = sum(b.solid_angle(0, np.arange(b.n_el)).sum() * b.n_az for b in bands)
+    expected = math.radians(120) * (math.sin(math.radians(40)) + 1.0)
+    assert abs(omega - expected) < 1e-9
+    dirs = np.concatenate([b.directions(0, *np.meshgrid(np.arange(b.n_az + 1), np.arange(b.n_el + 1)))
+                           .reshape(-1, 3) for b in bands])
+    assert np.allclose(np.linalg.norm(dirs, axis=1), 1.0) and dirs[:, 1].max() > 0.999  # straight down
 
 
-def test_same_inputs_same_bytes_and_speckle_is_shared_between_views():
-    scene = Scene((plate(0, 4.0, 0.5, yaw_deg=30.0, material="concrete"),), speckle_seed=11)
-    a = trace_paths(scene, RIG, POSE, NARROW)
-    b = trace_paths(scene, RIG, POSE, NARROW)
-    assert a.amplitude.tobytes() == b.amplitude.tobytes() and a.last_m.tobytes() == b.last_m.tobytes()
-    cells = np.array([[1, 2, 3], [1, 2, 3], [1, 2, 4]])
-    ph = speckle_phase(11, np.array([0, 0, 0]), np.array([5, 5, 5]), cells)
-    assert ph[0] == ph[1] and ph[0] != ph[2] and np.all((ph >= 0) & (ph < 2 * math.pi))
-    # a second radar elsewhere sees the same surface cells with the same phase (diffuse only here)
-    diffuse = TraceSettings(angular_step_deg=0.1, az_fov_deg=(-15, 15), el_fov_deg=(-15, 15),
-                            power_floor_db=None, diffuse_fraction=1.0)
-    other = look_at([0.0, 0.8, 1.2], [4.0, 0.0, 1.0])
-    phases = []
-    for pose in (POSE, other):
-        paths = trace_paths(scene, RIG, pose, diffuse)
-        cell = np.floor(transform_points(pose, paths.last_m) / diffuse.speckle_cell_m + 0.5).astype(int)
-        phases.append({(t, *c): ph for t, c, ph in zip(paths.triangle_id, cell, np.angle(paths.amplitude))})
-    shared = set(phases[0]) & set(phases[1])
-    assert len(shared) > 20
-    diff = np.array([np.angle(np.exp(1j * (phases[0][k] - phases[1][k]))) for k in shared])
-    assert np.max(np.abs(diff)) < 1e-9
+def test_ground_at_the_radars_foot_returns_at_the_radars_height():
+    scene = Scene((make_ground(1000, "asphalt", (12, 12)),), speckle_seed=1)
+    pose = look_at([0, 0, 1.25], [5, 0, 1.25])
+    paths = trace_paths(scene, RIG, pose, trace_settings("draft", edges=False, diffuse=False))
+    near = np.linalg.norm(paths.last_m, axis=1) < 1.3
+    assert near.any()  # the specular return from below the radar, at 1.25 m
+    length = np.linalg.norm(paths.first_m, axis=1) + paths.interior_m + np.linalg.norm(paths.last_m, axis=1)
+    strongest = np.argmax(np.abs(paths.amplitude) * near)
+    assert abs(length[strongest] / 2 - 1.25) < 0.05
 
 
-def test_thread_count_does_not_change_the_bytes(monkeypatch):
+def test_same_inputs_same_bytes_and_threads_do_not_change_them(monkeypatch):
     box = SceneObject(0, "box", (box_part("body", (4.0, 1.8, 1.4), "metal", (0, 0, 0.7)),))
-    scene = Scene((box, make_ground(1000, "asphalt", (24, 24))))
+    scene = Scene((box, make_ground(1000, "asphalt", (24, 24))), speckle_seed=9)
     pose = look_at([5.0, 0, 1.25], [0, 0, 1.25])
-    settings = TraceSettings(angular_step_deg=0.25, az_fov_deg=(-30, 30), el_fov_deg=(-30, 20))
+    settings = trace_settings("draft", az_fov_deg=(-30, 30), el_fov_deg=(-40, 20))
     runs = []
-    for threads in ("1", "2"):
+    for threads in ("1", "2", "2"):
         monkeypatch.setenv("RIMR_RAY_THREADS", threads)
         runs.append(trace_paths(scene, RIG, pose, settings))
-    assert len(runs[0]) > 2 * 32768 // 4  # several ray blocks
-    for field in ("first_m", "last_m", "interior_m", "amplitude", "triangle_id", "bounces"):
-        assert getattr(runs[0], field).tobytes() == getattr(runs[1], field).tobytes()
+    assert len(runs[0]) > 1000
+    for field in ("first_m", "last_m", "interior_m", "amplitude", "triangle_id", "bounces", "kind"):
+        assert getattr(runs[0], field).tobytes() == getattr(runs[1], field).tobytes() == \
+            getattr(runs[2], field).tobytes()
+    kinds = np.bitwise_or.reduce(runs[0].kind)
+    assert kinds & KIND_PO and kinds & KIND_DIFFUSE and kinds & KIND_EDGE
+    other = trace_paths(Scene(scene.objects, speckle_seed=10), RIG, pose, settings)
+    assert other.amplitude.tobytes() != runs[0].amplitude.tobytes()  # a new speckle draw
 
 
-def test_settings_presets_and_validation():
-    assert trace_settings("draft").max_bounces == 2
-    assert trace_settings("high", seed=3).seed == 3
+def test_settings_presets_model_record_and_validation():
+    assert [trace_settings(p).angular_step_deg for p in ("draft", "default", "high")] == [0.5, 0.25, 0.1]
+    assert trace_settings("draft").max_bounces == 3  # a trihedral's triple bounce at every preset
+    assert trace_settings("high", edges=False).edges is False
+    model = scattering_model(RIG, trace_settings("default"))
+    assert model["model"] == "sbr-po" and model["settings"]["angular_step_deg"] == 0.25
+    assert model["materials"]["glass"]["thickness_m"] > 0 and abs(model["frequency_hz"] - 61.875e9) < 1e6
     with pytest.raises(KeyError, match="draft"):
         trace_settings("ultra")
     with pytest.raises(RimrError, match="max_bounces"):
         TraceSettings(max_bounces=0)
     with pytest.raises(RimrError, match="el_fov_deg"):
         TraceSettings(el_fov_deg=(10, -10))
+    with pytest.raises(RimrError, match="refine_size_m"):
+        TraceSettings(refine_size_m=0.0)
 
 
 def test_scenarios_build_deterministic_scenes():
-    from rimr.simulator.meshio import from_trimesh
-    from rimr.simulator.scenarios import GROUND_ID, build_scene, load_scenario, scenario_names
+    from rimr.simulator.scene.meshio import from_trimesh
+    from rimr.simulator.scene.scenarios import GROUND_ID, build_scene, load_scenario, scenario_names
     import trimesh
     assert {"cars", "lbox-lab", "free-space"} <= set(scenario_names())
     with pytest.raises(KeyError, match="free-space"):
@@ -219,9 +194,9 @@ def test_scenarios_build_deterministic_scenes():
 
 
 def test_lbox_lab_has_walls_floor_and_a_flag_robot_that_moves():
-    from rimr.simulator.meshio import from_trimesh
-    from rimr.simulator.scenarios import CLUTTER_ID0, build_scene, load_scenario
-    lbox = pytest.importorskip("rimr.simulator.lbox", reason="L-box assets not written yet")
+    from rimr.simulator.scene.meshio import from_trimesh
+    from rimr.simulator.scene.scenarios import CLUTTER_ID0, build_scene, load_scenario
+    from rimr.simulator.scene import lbox
     asset = from_trimesh(lbox.make_lbox(), name="lbox", category="lbox", material="cardboard")
     rig = load_rig("3drimr-2snap")
     cfg = load_scenario("lbox-lab")
@@ -235,29 +210,13 @@ def test_lbox_lab_has_walls_floor_and_a_flag_robot_that_moves():
     assert not np.allclose(scenes[0].by_id(CLUTTER_ID0).pose, scenes[1].by_id(CLUTTER_ID0).pose)
     # the robot shows up in the radar returns of some view (a distractor, not ground truth)
     scene = scenes[0]
-    seen = [np.any(trace_paths(scene, RIG, pose, TraceSettings(angular_step_deg=0.5, max_bounces=1)).object_id
+    seen = [np.any(trace_paths(scene, RIG, pose, TraceSettings(angular_step_deg=0.5, max_bounces=1, edges=False)).object_id
                    == CLUTTER_ID0) for pose in rig.views.poses()]
     assert any(seen)
 
 
-def test_large_metal_plate_returns_like_its_image_source():
-    """A mirror much larger than the lobe footprint sends back what a radar at the mirror image
-    (distance 2d) would receive: Friis, Pt Gt Gr lambda^2 R / ((4 pi)^2 (2d)^2)."""
-    d = 3.0
-    settings = TraceSettings(angular_step_deg=0.2, az_fov_deg=(-30, 30), el_fov_deg=(-30, 30),
-                             power_floor_db=None, diffuse_fraction=0.0)
-    paths = trace_paths(Scene((plate(0, d, 4.0),)), RIG, POSE, settings)
-    a = RIG.antenna
-    g = 10 ** ((a.tx_gain_dbi + a.rx_gain_dbi) / 10)
-    from rimr.simulator.materials import get_material
-    refl = float(get_material("metal").reflectance(np.array(1.0), RIG.chirp.start_freq_hz))
-    expected = RIG.receiver.tx_power_w * g * RIG.chirp.wavelength_m ** 2 * refl / ((4 * math.pi) ** 2 * (2 * d) ** 2)
-    # the returns come from within a few lobe widths of boresight, where the pattern is within 1 %
-    assert abs(10 * math.log10(total_power(paths) / expected)) < 0.1
-
-
 def test_scenario_from_a_toml_file(tmp_path):
-    from rimr.simulator.scenarios import load_scenario
+    from rimr.simulator.scene.scenarios import load_scenario
     path = tmp_path / "wet-road.toml"
     path.write_text('base = "cars"\nground_material = "concrete"\nyaw_step_deg = 10.0\n')
     cfg = load_scenario(path)
@@ -268,23 +227,3 @@ def test_scenario_from_a_toml_file(tmp_path):
     path.write_text("base = \n")
     with pytest.raises(RimrError, match="not valid TOML"):
         load_scenario(path)
-
-
-def test_ground_speckle_is_shared_between_views():
-    """The ground lies on z = 0; speckle cells are centred on multiples of the cell size, so a ground
-    point's cell does not hang on the last bit of its z and two radars see the same phase."""
-    scene = Scene((make_ground(1000, "asphalt", (12, 12)),), speckle_seed=3)
-    diffuse = TraceSettings(angular_step_deg=0.2, az_fov_deg=(-20, 20), el_fov_deg=(-40, -5),
-                            power_floor_db=None, diffuse_fraction=1.0, max_bounces=1)
-    poses = [look_at([3.0, 0.0, 1.25], [0.0, 0.0, 0.0]), look_at([0.0, 3.0, 1.25], [0.0, 0.0, 0.0])]
-    phases = []
-    for pose in poses:
-        paths = trace_paths(scene, RIG, pose, diffuse)
-        world = transform_points(pose, paths.last_m)
-        assert np.max(np.abs(world[:, 2])) < 1e-6  # ground returns only
-        cell = np.floor(world / diffuse.speckle_cell_m + 0.5).astype(int)
-        phases.append({(t, *c): ph for t, c, ph in zip(paths.triangle_id, cell, np.angle(paths.amplitude))})
-    shared = set(phases[0]) & set(phases[1])
-    assert len(shared) > 20
-    diff = np.array([np.angle(np.exp(1j * (phases[0][k] - phases[1][k]))) for k in shared])
-    assert np.max(np.abs(diff)) < 1e-9

@@ -8,9 +8,11 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from rimr.models.config import (Config, ConfigError, OptimConfig, TrainConfig, load_config, parse_override,
-                                register_task_config)
-from rimr.models.trainer import Trainer, load_checkpoint
+from rimr.models.checkpoints import read_checkpoint as load_checkpoint
+from rimr.models.config import Config, ConfigError, OptimConfig, TrainConfig, parse_override
+from rimr.models.stages import load_config
+from rimr.models.task import GanTask
+from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
 
 
@@ -20,7 +22,6 @@ class ToyConfig:
     use_d: bool = True
 
 
-register_task_config("toy", ToyConfig)
 
 
 class ToyData(Dataset):
@@ -38,15 +39,17 @@ class ToyData(Dataset):
         return {"x": self.x[i], "y": self.y[i], "index": i}
 
 
-class ToyTask:
+class ToyTask(GanTask):
     def __init__(self, config, info):
         self.cfg = config.task
         self.seen = []
 
+    def build_generator(self):
+        return nn.Sequential(nn.Linear(4, self.cfg.width), nn.BatchNorm1d(self.cfg.width), nn.ReLU(),
+                             nn.Linear(self.cfg.width, 3))
+
     def build_networks(self):
-        G = nn.Sequential(nn.Linear(4, self.cfg.width), nn.BatchNorm1d(self.cfg.width), nn.ReLU(),
-                          nn.Linear(self.cfg.width, 3))
-        nets = {"G": G}
+        nets = {"G": self.build_generator()}
         if self.cfg.use_d:
             nets["D"] = nn.Sequential(nn.Linear(7, self.cfg.width), nn.LeakyReLU(0.2), nn.Linear(self.cfg.width, 1))
         return nets
@@ -68,6 +71,9 @@ class ToyTask:
         if D is not None:
             out["G_gan"] = ((D(torch.cat([self.x, self.fake], 1)) - 1) ** 2).mean()
         return out
+
+    def predict(self, G, x):
+        return G(x)
 
     def snapshot(self):
         return np.full((4, 6, 3), 128, np.uint8)
@@ -131,7 +137,7 @@ def test_checkpoint_round_trip_and_contents(tmp_path):
     ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
     assert ckpt["step"] == 3 and ckpt["epoch"] == 1 and ckpt["stage"] == "toy"
     assert ckpt["rig"] == '{"name": "r"}' and ckpt["data_info"] == {"size": 3}
-    assert Config.from_dict(ckpt["config"]) == Config.from_dict(tr.config.to_dict())
+    assert Config.from_dict(ckpt["config"], ToyConfig) == tr.config
     assert set(ckpt["models"]) == {"G", "D"} and set(ckpt["optimizers"]) == {"G", "D"}
     other = Trainer(toy_config(seed=99), ToyData(), tmp_path / "o", ToyTask)
     other.load_state_dict(ckpt)
@@ -162,7 +168,13 @@ def test_task_without_discriminator_and_logs(tmp_path):
     assert records[-1]["eta_s"] == 0.0 and records[-1]["it_per_s"] > 0
     assert sorted(p.name for p in (tmp_path / "images").iterdir()) == ["step-0000002.png", "step-0000004.png",
                                                                         "step-0000006.png"]
-    assert any((tmp_path / "tb").iterdir())
+    # TensorBoard holds the same scalars as the CSV log
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    events = EventAccumulator(str(tmp_path / "tb"))
+    events.Reload()
+    logged = events.Scalars("G_total")
+    assert [e.step for e in logged] == [1, 2, 3, 4, 5, 6]
+    assert [e.value for e in logged] == pytest.approx([float(r["G_total"]) for r in rows], rel=1e-6)
 
 
 def test_learning_rate_schedule():
@@ -189,7 +201,7 @@ def test_presets_overrides_and_errors(tmp_path):
         load_config("paper", ["optim.lr=-1"], stage="stage1")
     with pytest.raises(ConfigError, match="must be an integer"):
         load_config("paper", ["optim.batch_size=2.5"], stage="stage1")
-    with pytest.raises(ConfigError, match="no such file or preset"):
+    with pytest.raises(KeyError, match="unknown training config preset 'nope'; presets: stage1-cpu, stage1-paper"):
         load_config("nope", stage="stage1")
     f = tmp_path / "mine.toml"
     f.write_text('base = "stage1-cpu"\nstage = "stage1"\n[optim]\nepochs = 3\ndecay_epochs = 1\n')
