@@ -172,11 +172,11 @@ def test_casters_keep_no_tracer_state_and_bad_backends_are_refused():
     caster = get_backend("embree").build(scene)
     tracer.trace_paths(scene, load_rig("iwr6843isk"), look_at([5.0, 0, 1.25], [0, 0, 1.25]),
                        tracer.TraceSettings(angular_step_deg=1.0, max_bounces=1), backend=caster)
-    assert caster in tracer._TABLES and not any(k.startswith("_rimr") for k in vars(caster))
-    cached, gone = len(tracer._TABLES), weakref.ref(caster)
+    assert not any(k.startswith("_rimr") for k in vars(caster))
+    gone = weakref.ref(caster)
     del caster
     gc.collect()
-    assert gone() is None and len(tracer._TABLES) == cached - 1  # the cache entry went with its caster
+    assert gone() is None  # the tracer kept nothing that holds the caster
     with pytest.raises(RimrError, match="must be a name, a backend or a ray caster"):
         resolve_caster(scene, object())
 
