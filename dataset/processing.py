@@ -86,12 +86,31 @@ def grid_cells(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return cells, inverse.reshape(-1), counts
 
 
+def taylor_window(n: int, nbar: int = 4, sidelobe_db: float = 30.0) -> np.ndarray:
+    """Taylor window of `n` points (unnormalised, 1 + 2 sum F_m cos ...): the first `nbar` - 1
+    sidelobes held near -`sidelobe_db` dB, the rest falling off like a uniform aperture's.
+
+    Written from the closed form (Carrara, Goodman & Majewski, Spotlight SAR, app. D) so that the
+    simulator needs no scipy.signal at run time.
+    """
+    b = 10.0 ** (sidelobe_db / 20.0)
+    a = np.arccosh(b) / np.pi
+    s2 = nbar ** 2 / (a ** 2 + (nbar - 0.5) ** 2)
+    m = np.arange(1, nbar)
+    coeff = np.empty(nbar - 1)
+    for i, mi in enumerate(m):
+        num = np.prod(1.0 - mi ** 2 / s2 / (a ** 2 + (m - 0.5) ** 2))
+        den = np.prod(1.0 - mi ** 2 / np.delete(m, i).astype(float) ** 2)
+        coeff[i] = (-1.0) ** (mi + 1) * num / (2.0 * den)
+    xi = (np.arange(n) - n / 2.0 + 0.5) / n
+    return 1.0 + 2.0 * np.cos(2.0 * np.pi * np.outer(xi, m)) @ coeff
+
+
 def _axis_window(name: str, n: int) -> np.ndarray:
     if n < 3 or name == "rect":
         return np.ones(n)
     if name == "taylor":
-        from scipy.signal import windows
-        return windows.taylor(n, nbar=4, sll=30, norm=False)
+        return taylor_window(n)
     return {"hann": np.hanning, "hamming": np.hamming, "blackman": np.blackman}[name](n)
 
 

@@ -1,5 +1,6 @@
 """DSP known answers: range, angle, power (radar equation), resolution, Cartesian regrid, CFAR, and
 numpy vs torch agreement. Point targets from simulator.radar.targets, IF from the fast synthesis."""
+import dataclasses
 import math
 
 import numpy as np
@@ -118,8 +119,15 @@ def test_cube_axes_and_peak_level():
     assert cube.max() == pytest.approx(abs(point_targets([target], rig).amplitude[0]), rel=0.01)
 
 
+def _rect(rig):
+    """The rig without an angle taper: the geometry tests below reason about the unwindowed lobes."""
+    return dataclasses.replace(rig, cube=dataclasses.replace(rig.cube, angle_window="rect"))
+
+
 def test_cartesian_regrid_puts_a_target_in_its_voxel():
-    rig = load_rig("3drimr-sar")
+    # The target sits 0.11 voxel past a height border; the brightest voxel is the one nearest in the
+    # cube's (u, v, r) sampling, which the broad Taylor lobe may make the neighbour: hence rect.
+    rig = _rect(load_rig("3drimr-sar"))
     u, v, dr = P.azimuth_sines(rig)[38], P.elevation_sines(rig)[36], rig.chirp.range_resolution_m
     r = 130 * dr
     p = r * np.array([u, -v, math.sqrt(1 - u * u - v * v)])  # sensor frame
@@ -146,7 +154,9 @@ def _noisy_cube_input(rig, seed=5):
 
 
 def test_cfar_finds_the_targets_and_holds_its_false_alarm_rate():
-    rig = load_rig("3drimr-2snap")
+    # rect: the factor-3 band below assumes the unwindowed cube's cell correlation (a taper correlates
+    # neighbouring angle cells further, so fewer independent alarms)
+    rig = _rect(load_rig("3drimr-2snap"))
     cube = P.radar_cube(_noisy_cube_input(rig), rig)
     pts, inten = P.cfar_points(cube, rig, pfa=1e-4)
     assert pts.shape[1] == 3 and len(pts) == len(inten) and inten.dtype == np.float32
@@ -191,3 +201,27 @@ def test_numpy_and_torch_agree():
         a = {tuple(np.round(q, 4)) for q in p_np}
         b = {tuple(np.round(q, 4)) for q in p_t.numpy()}
         assert len(a ^ b) <= max(1, len(a | b) // 50), kwargs
+
+
+def test_taylor_window_matches_its_reference_and_lowers_the_angle_sidelobes():
+    from scipy.signal import windows
+    for n in (3, 4, 8, 16, 33):
+        np.testing.assert_allclose(P.taylor_window(n), windows.taylor(n, nbar=4, sll=30, norm=False),
+                                   atol=1e-12)
+    # one target on an azimuth bin: the peak sidelobe along azimuth, rect vs the default taper
+    psl = {}
+    for rig in (_rect(load_rig("3drimr-sar")), load_rig("3drimr-sar")):
+        cube = P.radar_cube(_if(rig, (4.0, 0.0, 0.0)), rig)
+        i, j, k = _peak(cube)
+        cut = cube[:, j, k] ** 2
+        # walk down the main lobe to its first null, then take the highest sidelobe
+        lo = i
+        while lo > 0 and cut[lo - 1] < cut[lo]:
+            lo -= 1
+        hi = i
+        while hi < len(cut) - 1 and cut[hi + 1] < cut[hi]:
+            hi += 1
+        side = max(cut[:lo].max(initial=0), cut[hi + 1:].max(initial=0))
+        psl[rig.cube.angle_window] = 10 * np.log10(side / cut[i])
+    assert -14.5 < psl["rect"] < -12.5  # a uniform aperture's -13.3 dB
+    assert psl["taylor"] < -25.0

@@ -188,9 +188,13 @@ def test_inspect_catches_corruption_missing_shard_and_schema(reference, tmp_path
     assert code == 2 and "shard-00001.h5: shard listed in the manifest is missing" in err
     shutil.copy(reference / "shard-00001.h5", shard)
     with h5py.File(data / "shard-00002.h5", "r+") as f:
-        f.attrs["schema_version"] = 2
+        f.attrs["schema_version"] = 99
     code, _, err = run_cli(["inspect", data, "--quick"], capsys)
-    assert code == 2 and "shard-00002.h5: schema_version 2" in err
+    assert code == 2 and "shard-00002.h5: schema_version 99" in err
+    with h5py.File(data / "shard-00002.h5", "r+") as f:
+        f.attrs["schema_version"] = 1  # a rimr 0.1 shard: refused with the way out
+    code, _, err = run_cli(["inspect", data, "--quick"], capsys)
+    assert code == 2 and "schema_version 1" in err and "Regenerate" in err and err.count("\n") == 1
 
 
 def test_bad_inputs_give_one_line_errors_and_write_nothing(assets, tmp_path, capsys):

@@ -142,7 +142,8 @@ def test_fresnel_known_values_and_registry():
     r_te = (cb - np.sqrt(4 - (1 - cb ** 2))) / (cb + np.sqrt(4 - (1 - cb ** 2)))
     assert fresnel_reflectance(cb, 4.0) == pytest.approx(r_te ** 2 / 2, rel=1e-12)
     assert fresnel_reflectance(1e-6, 4.0) == pytest.approx(1.0, abs=1e-5)  # grazing
-    assert get_material("metal").reflectance(np.array(1.0), 60e9) > 0.99
+    metal = get_material("metal")
+    assert metal.is_conductor and fresnel_reflectance(1.0, metal.complex_permittivity(60e9)) > 0.99
     assert {"metal", "glass", "rubber", "asphalt", "concrete", "cardboard"} <= set(material_names())
     with pytest.raises(KeyError, match="cardboard"):
         get_material("kryptonite")

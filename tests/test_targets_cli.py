@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rimr.cli.sim import main
-from rimr.dataset.shards import read_manifest
+from rimr.dataset.shards import SCHEMA_VERSION, read_manifest
 from rimr.simulator.files import sha256_file
 from rimr.simulator.radar.dca1000 import read_capture
 
@@ -41,7 +41,7 @@ def test_targets_writes_a_shard_an_outside_tool_can_process(tmp_path, capsys):
     shard = out / manifest["shards"][0]["file"]
     assert manifest["shards"][0]["sha256"] == sha256_file(shard)
     with h5py.File(shard, "r") as f:
-        assert f.attrs["schema_version"] == 1
+        assert f.attrs["schema_version"] == SCHEMA_VERSION
         rig = json.loads(f.attrs["rig"])
         scene = json.loads(f.attrs["scene"])
         assert json.loads(f.attrs["generator"])["config_hash"] == manifest["config_hash"]
