@@ -151,13 +151,26 @@ def inspect_command(dataset, quick) -> None:
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--sample", "index", type=int, default=0, show_default=True, help="Sample index.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG file to write.")
-def preview_command(dataset, index, out) -> None:
-    """One picture of a sample: rig layout, radar cubes, depth images, GT and back-projected clouds."""
-    from rimr.dataset.preview import preview
+@click.option("--parts", is_flag=True,
+              help="Instead: split each view's cube into single-bounce, multipath and diffraction parts "
+                   "(traces the sample again; needs --meshes).")
+@click.option("--meshes", "mesh_paths", multiple=True, type=click.Path(path_type=Path),
+              help="With --parts: mesh files or folders holding the dataset's meshes (found by content).")
+def preview_command(dataset, index, out, parts, mesh_paths) -> None:
+    """One picture of a sample: rig layout, radar cubes, depth images, GT and back-projected clouds;
+    with --parts, the radar cubes split by how the paths scattered."""
+    from rimr.dataset.preview import preview, preview_parts
 
     if out.suffix.lower() != ".png":
         raise RimrError(f"{out}: --out must be a .png file")
-    preview(dataset, index, out)
+    if mesh_paths and not parts:
+        raise RimrError("--meshes is only used with --parts")
+    if parts:
+        if not mesh_paths:
+            raise RimrError("--parts needs --meshes: the folder or files of the dataset's meshes")
+        preview_parts(dataset, index, out, list(mesh_paths))
+    else:
+        preview(dataset, index, out)
     click.echo(f"wrote {out}")
 
 

@@ -53,7 +53,8 @@ def describe(root: str | Path, verify: str = "checksum") -> str:
     lines.append(f"rig {rig.name}: {rig.num_antennas} virtual antennas, {c.num_samples} samples at "
                  f"{c.sample_rate_hz / 1e6:.3f} Msps, f0 {c.start_freq_hz / 1e9:.2f} GHz, range bin "
                  f"{c.range_resolution_m * 100:.2f} cm, max range {c.max_range_m:.2f} m, camera "
-                 f"{rig.camera.width}x{rig.camera.height}, views {rig.views.layout} x {rig.views.count}")
+                 f"{rig.camera.width}x{rig.camera.height}, views {rig.views.layout} x {rig.views.count}, angle window "
+                 f"{rig.cube.angle_window}")
     scene = ds.attr_json("scene")
     if scene:
         lines.append("scene " + _scene_summary(scene))
@@ -89,9 +90,13 @@ def _scene_summary(scene: dict) -> str:
             parts.append("flag-robot distractor")
         parts.append(f"yaw step {sc.get('yaw_step_deg')} +- {sc.get('yaw_jitter_deg')} deg")
     if tr:
-        step = tr.get("angular_step_deg") if tr.get("rays_per_square_degree") is None else \
-            1.0 / float(tr["rays_per_square_degree"]) ** 0.5
-        parts.append(f"quality {scene.get('quality', '?')}: ray step {step} deg, {tr.get('max_bounces')} bounces")
+        parts.append(f"quality {scene.get('quality', '?')}: tube step {tr.get('angular_step_deg')} deg, "
+                     f"{tr.get('max_bounces')} bounces, edges {'on' if tr.get('edges') else 'off'}")
+    model = scene.get("scattering")
+    if model:
+        parts.append(f"scattering {model.get('model')} v{model.get('version')} at "
+                     f"{float(model.get('frequency_hz', 0)) / 1e9:.2f} GHz, polarisation "
+                     f"{model.get('polarization_deg')} deg (docs/physics.md)")
     noise = scene.get("noise")
     if noise:
         parts.append(f"noise {noise.get('model')} {noise.get('power_w', 0):.3g} W/sample")
@@ -110,6 +115,14 @@ def _box_corners_xy(box: np.ndarray) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * [length / 2, width / 2]
     return local @ np.array([[c, s], [-s, c]]) + [cx, cy]
+
+
+def _save(fig: Figure, out: str | Path, dpi: int) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_file(out) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    return out
 
 
 def preview(root: str | Path, index: int, out: str | Path) -> Path:
@@ -225,8 +238,59 @@ def preview(root: str | Path, index: int, out: str | Path) -> Path:
             ax.set_xlabel("u [px]")
             ax.set_ylabel("v [px]")
             fig.colorbar(im, ax=ax, label="depth [m]", shrink=0.9, pad=0.01)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_file(out) as tmp:
-        fig.savefig(tmp, dpi=80, format="png")
-    return out
+    return _save(fig, out, dpi=80)
+
+
+def preview_parts(root: str | Path, index: int, out: str | Path, meshes: list[str | Path]) -> Path:
+    """Write one PNG for sample `index` that splits each view's radar cube into single-bounce,
+    multipath and diffraction parts (`parts.PARTS`). The sample is traced again from the dataset's
+    configuration (its meshes found by content among `meshes`), noise-free; the panels share one dB
+    scale per view, relative to the total's peak."""
+    from .generate.config import config_from_manifest
+    from .generate.sample import trace_sample
+    from .parts import PARTS, diffuse_mask, part_if
+
+    root = Path(root)
+    manifest = read_manifest(root)
+    cfg = config_from_manifest(root, manifest, meshes)
+    if not 0 <= index < cfg.num_samples:
+        raise RimrError(f"{root}: --sample {index} out of range 0..{cfg.num_samples - 1}")
+    rig = cfg.rig
+    _, views = trace_sample(cfg, index)
+    u, w = processing.azimuth_sines(rig), processing.elevation_sines(rig)
+    az_deg = np.degrees(np.arcsin(np.clip(u, -1, 1)))
+    el_deg = np.degrees(np.arcsin(np.clip(w, -1, 1)))
+    rng_m = processing.range_axis_m(rig)
+    cols = ("total", *PARTS)
+    fig = Figure(figsize=(4.4 * len(cols), 3.6 * 2 * len(views) + 0.6), layout="constrained")
+    grid = fig.add_gridspec(2 * len(views), len(cols))
+    m, o = cfg.sample(index)
+    fig.suptitle(f"{root.name} sample {index}: {cfg.meshes[m].name}, orientation {o}, quality {cfg.quality}"
+                 " - cube split by scattering (noise-free, dB re the total's peak per view)", fontsize=13)
+    for v, paths in enumerate(views):
+        cubes = {k: processing.radar_cube(x, rig).astype(np.float64) for k, x in part_if(paths, rig).items()}
+        peak = max(float(cubes["total"].max()), 1e-30)
+        energy = float(np.sum(cubes["total"] ** 2)) or 1.0
+        dif = float(np.sum(np.abs(paths.amplitude[diffuse_mask(paths)]) ** 2) /
+                    max(np.sum(np.abs(paths.amplitude) ** 2), 1e-300))
+        for c, name in enumerate(cols):
+            cube = cubes[name]
+            share = float(np.sum(cube ** 2)) / energy
+            label = f"{name}: {share:.0%} of the energy" + (f", {dif:.0%} diffuse paths" if name == "total" else "")
+            for r, (img, x_ax, y_ax, ylab) in enumerate((
+                    (cube.max(axis=2), az_deg, el_deg, "elevation [deg]"),
+                    (cube.max(axis=1), az_deg, rng_m, "range [m]"))):
+                ax = fig.add_subplot(grid[2 * v + r, c])
+                db = np.maximum(20.0 * np.log10(np.maximum(img, 1e-30) / peak), -40.0)
+                im = ax.pcolormesh(x_ax, y_ax, db.T, shading="nearest", cmap="magma", vmin=-40, vmax=0)
+                if r == 1:
+                    lit = np.flatnonzero(cubes["total"].max(axis=(0, 1)) > peak * 1e-2)
+                    if len(lit):
+                        ax.set_ylim(rng_m[max(lit[0] - 8, 0)], rng_m[min(lit[-1] + 8, len(rng_m) - 1)])
+                ax.set_xlabel("azimuth [deg]")
+                ax.set_ylabel(ylab)
+                ax.set_title(f"view {v}, {label}" if r == 0 else f"view {v}, {name}: top (max over elevation)",
+                             fontsize=9)
+            if c == len(cols) - 1:
+                fig.colorbar(im, ax=ax, label="dB", shrink=0.9, pad=0.01)
+    return _save(fig, out, dpi=70)

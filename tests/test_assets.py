@@ -36,17 +36,23 @@ REAL = {
     "sports": ((4.25, 4.6), (1.82, 1.97), (1.15, 1.30), (2.35, 2.65)),
 }
 PARTS = {"body", "glass_front", "glass_rear", "glass_side_l", "glass_side_r", "wheel_fl", "wheel_fr",
-         "wheel_rl", "wheel_rr", "mirror_l", "mirror_r"}
+         "wheel_rl", "wheel_rr", "mirror_l", "mirror_r", "window_seals", "interior_dashboard", "interior_seats"}
 SEEDS = (0, 1, 2)
 
 
-def _cars():
-    return [(t, s, make_car(t, s)) for t in car_types() for s in SEEDS]
+def _cars(open_windows: bool = True):
+    return [(t, s, make_car(t, s, open_windows=open_windows)) for t in car_types() for s in SEEDS]
 
 
 @pytest.fixture(scope="module")
 def cars():
     return _cars()
+
+
+@pytest.fixture(scope="module")
+def closed_cars():
+    """The same cars with the body a closed shell behind the glass (no window openings)."""
+    return _cars(open_windows=False)
 
 
 def _wheel_centre(g: trimesh.Trimesh) -> np.ndarray:
@@ -81,18 +87,23 @@ def test_dimensions_inside_real_vehicle_ranges_and_equal_to_spec(cars):
         np.testing.assert_allclose(body.bounds.mean(axis=0)[:2], 0.0, atol=1e-6)
 
 
-def test_parts_named_closed_and_sized(cars):
-    for t, seed, scene in cars:
+def test_parts_named_closed_and_sized(cars, closed_cars):
+    for (t, seed, scene), (_, _, closed) in zip(cars, closed_cars):
         assert set(scene.geometry) == PARTS, t
+        shell = closed.geometry["body"]
+        assert shell.is_watertight and shell.is_winding_consistent and shell.volume > 0, t
         body = scene.geometry["body"]
-        assert body.is_watertight and body.is_winding_consistent and body.volume > 0, t
-        for name in ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr", "mirror_l", "mirror_r"):
+        assert body.is_winding_consistent and not body.is_watertight, t  # open at the windows
+        for name in ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr", "mirror_l", "mirror_r",
+                     "interior_dashboard", "interior_seats"):
             g = scene.geometry[name]
-            assert g.is_watertight and g.volume > 0, f"{t} {name}"
+            assert g.is_winding_consistent and g.volume > 0, f"{t} {name}"
+        for name in ("interior_dashboard", "interior_seats"):  # inside the cabin, clear of the shell
+            assert shell.contains(scene.geometry[name].vertices).all(), f"{t} seed {seed} {name}"
         assert scene.geometry["glass_side_l"].vertices[:, 1].min() > 0.5
         assert scene.geometry["glass_side_r"].vertices[:, 1].max() < -0.5
         tris = sum(len(g.faces) for g in scene.geometry.values())
-        assert 3000 < tris < 10000, f"{t}: {tris} triangles"
+        assert 3000 < tris < 12000, f"{t}: {tris} triangles"
         # a pickup has an open bed: a vertical ray down behind the cab meets the bed floor well below
         # the rails; everyone else's rear deck is the top of the body there
         if t == "pickup":
@@ -126,10 +137,10 @@ def test_wheels_on_the_ground_at_the_wheelbase_and_in_their_arches(cars):
         np.testing.assert_allclose(centres["wheel_fl"] * [1, -1, 1], centres["wheel_fr"], atol=1e-9)
 
 
-def test_glass_lies_just_proud_of_the_body(cars):
-    """From every glass triangle, along its outward normal back into the car, the body surface is
-    0..12 mm behind the glass (4 mm nominal)."""
-    for t, seed, scene in cars:
+def test_glass_lies_just_proud_of_the_body(closed_cars):
+    """From every glass triangle, along its outward normal back into the car, the closed body shell
+    is 0..12 mm behind the glass (4 mm nominal)."""
+    for t, seed, scene in closed_cars:
         body = scene.geometry["body"]
         for name in ("glass_front", "glass_rear", "glass_side_l", "glass_side_r"):
             g = scene.geometry[name]
@@ -142,6 +153,38 @@ def test_glass_lies_just_proud_of_the_body(cars):
             assert gap.max() < 0.012, f"{t} seed {seed} {name}: glass {gap.max() * 1e3:.1f} mm off the body"
             # facing outward: the normal points away from the body's centre line
             assert np.mean(np.sum(n * (g.triangles_center - [0, 0, 0.5]), axis=1) > 0) > 0.95
+
+
+def test_windows_open_into_the_cabin_and_leave_no_gap(cars):
+    """Rays from outside at the cabin: none reaches an interior part without crossing glass (no gap
+    between the window openings and the glass), while most rays through the glass fly on past where
+    the body used to be (the openings cover the windows)."""
+    rng = np.random.default_rng(0)
+    for t, seed, scene in cars:
+        if seed:
+            continue
+        names = list(scene.geometry)
+        whole = trimesh.util.concatenate([scene.geometry[n] for n in names])
+        owner = np.repeat(np.arange(len(names)), [len(scene.geometry[n].faces) for n in names])
+        seats = scene.geometry["interior_seats"]
+        aim = seats.sample(3000, seed=1) if "seed" in seats.sample.__code__.co_varnames else seats.sample(3000)
+        d = rng.normal(size=(len(aim), 3))
+        d[:, 2] = np.abs(d[:, 2]) * 0.5  # from above the horizon, as a radar or camera would
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        origin = aim + 6.0 * d
+        tri = whole.ray.intersects_first(origin, -d)
+        first = np.array([names[owner[i]] if i >= 0 else "" for i in tri])
+        assert not np.isin(first, ["interior_seats", "interior_dashboard"]).any(), \
+            f"{t}: an interior part seen through a gap beside the glass"
+        body = scene.geometry["body"]
+        for name in ("glass_front", "glass_rear", "glass_side_l"):
+            g = scene.geometry[name]
+            n, c = g.face_normals, g.triangles_center
+            loc, idx, _ = body.ray.intersects_location(c - 0.001 * n, -n, multiple_hits=False)
+            gap = np.full(len(c), np.inf)
+            gap[idx] = np.linalg.norm(loc - c[idx], axis=1)
+            backed = np.average(gap < 0.015, weights=g.area_faces)
+            assert backed < (0.35 if "side" in name else 0.10), f"{t} {name}: {backed:.0%} of the glass backed by body"
 
 
 def test_deterministic_and_seed_dependent():
@@ -241,7 +284,8 @@ def test_cli_cars_types_naming_overwrite(tmp_path):
     side = tomllib.loads((out / "meshes.toml").read_text())
     assert side["van_0001"] == {"file": "van_0001.glb", "category": "van", "scale_to_m": 1.0, "up": "z",
                                 "forward": "x", "material": "metal",
-                                "materials": {"glass": "glass", "wheel": "rubber"}}
+                                "materials": {"glass": "glass", "wheel": "rubber", "window_seals": "rubber",
+                                              "interior_seats": "upholstery", "interior_dashboard": "plastic"}}
     assert "--types suv,van" in (out / "meshes.toml").read_text()
     # a non-empty folder is refused, nothing touched
     before = {p.name: p.read_bytes() for p in out.iterdir()}

@@ -155,6 +155,7 @@ def test_inspect_and_preview(assets, tmp_path, capsys):
     code, text, err = run_cli(["inspect", out], capsys)
     assert code == 0, err
     assert "1 samples" in text and "radar/if" in text and "scenario cars" in text and "sha256" in text
+    assert "scattering sbr-po v1 at 61.87 GHz" in text and "angle window taylor" in text
     png = tmp_path / "p.png"
     code, text, err = run_cli(["preview", out, "--sample", 0, "--out", png], capsys)
     assert code == 0, err
@@ -170,6 +171,19 @@ def test_inspect_and_preview(assets, tmp_path, capsys):
             assert np.count_nonzero(panel.max(-1) - panel.min(-1) > 60) > 2000, (row, col)
     code, _, err = run_cli(["preview", out, "--sample", 5, "--out", png], capsys)
     assert code == 2 and "out of range" in err
+    # the cube split by scattering: traced again from the dataset's config and its meshes
+    parts_png = tmp_path / "parts.png"
+    code, _, err = run_cli(["preview", out, "--parts", "--meshes", assets, "--out", parts_png], capsys)
+    assert code == 0, err
+    image = np.asarray(Image.open(parts_png).convert("RGB")).astype(int)
+    assert image.shape[1] == 4 * 4.4 * 70  # total, single, multi, diffraction
+    code, _, err = run_cli(["preview", out, "--parts", "--out", parts_png], capsys)
+    assert code == 2 and "--parts needs --meshes" in err
+    other = tmp_path / "other"
+    other.mkdir()
+    trimesh.creation.box((4.0, 1.7, 1.3)).export(other / "boxcar.obj")
+    code, _, err = run_cli(["preview", out, "--parts", "--meshes", other, "--out", parts_png], capsys)
+    assert code == 2 and "mesh 'box.obj' of this dataset is not among" in err and err.count("\n") == 1
 
 
 def test_inspect_catches_corruption_missing_shard_and_schema(reference, tmp_path, capsys):

@@ -107,7 +107,7 @@ def test_shipped_cars_load_with_their_sidecar():
         length, width, height = asset.extents_m
         assert 3.5 <= length <= 6.5 and 1.6 < width < length and 1.0 < height < 2.2, path.name
         assert abs(asset.bounds_m[0, 2]) < 1e-9
-        assert {p.material for p in asset.parts} == {"metal", "glass", "rubber"}  # by part-name prefix
+        assert {p.material for p in asset.parts} == {"metal", "glass", "rubber", "upholstery", "plastic"}
 
 
 def test_a_car_in_centimetres_is_refused_with_the_scale_hint(tmp_path):

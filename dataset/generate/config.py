@@ -143,6 +143,32 @@ def sample_seed(config_hash: str, g: int) -> int:
     return int.from_bytes(digest[:8], "little") & (2 ** 63 - 1)
 
 
+def config_from_manifest(root: str | Path, manifest: dict, meshes: Sequence[str | Path]) -> GenerateConfig:
+    """The configuration that wrote the dataset at `root` (its `manifest`), with its meshes found by
+    content among `meshes` (files or folders); RimrError when a mesh is missing or the rebuilt
+    configuration does not hash to the manifest's (another rimr version wrote it)."""
+    c = manifest.get("config") or {}
+    try:
+        by_hash = {e.sha256: e for e in resolve_meshes(meshes, check=False)}
+        entries = []
+        for m in c["meshes"]:
+            if m["sha256"] not in by_hash:
+                raise RimrError(f"{root}: mesh {m['file']!r} of this dataset is not among "
+                                f"{', '.join(str(p) for p in meshes)} (or its file or sidecar changed)")
+            entries.append(dataclasses.replace(by_hash[m["sha256"]], name=m["name"], category=m["category"]))
+        cfg = GenerateConfig(
+            meshes=tuple(entries), orientations=c["orientations"], rig_json=json.dumps(c["rig"]),
+            scenario=c["scenario"], quality=c["quality"], seed=c["seed"], shard_size=c["shard_size"],
+            test_orientations=tuple(c["test_orientations"]), trace=c["trace"], gt_points=c["gt_points"],
+            cache_cubes=c["cache_cubes"], backend=c.get("backend", DEFAULT_BACKEND),
+            sar_rig_json=None if c.get("sar_rig") is None else json.dumps(c["sar_rig"]))
+    except (KeyError, TypeError) as exc:
+        raise RimrError(f"{root}: the manifest's config lacks {exc}; cannot rebuild its samples") from None
+    if cfg.config_hash != manifest.get("config_hash"):
+        raise RimrError(f"{root}: its configuration does not rebuild here (written by another rimr version?)")
+    return cfg
+
+
 def split_orientations(orientations: int, *, split: str | None, test_fraction: float | None,
                       seed: int) -> tuple[int, tuple[int, ...]]:
     """(orientations, test orientation indices) for a split preset or a test fraction.

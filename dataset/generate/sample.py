@@ -17,6 +17,7 @@ from typing import Any, Callable
 import numpy as np
 
 from rimr.simulator import camera
+from rimr.simulator.radar.paths import PathSet
 from rimr.simulator.radar.signal import add_thermal_noise, synthesize_if, thermal_noise_power_w
 from rimr.simulator.scene import meshio
 from rimr.simulator.scene.scenarios import ScenarioConfig, build_scene
@@ -45,6 +46,27 @@ def _seed_int(seq: np.random.SeedSequence) -> int:
     return int(seq.generate_state(2, np.uint32).astype(np.uint64) @ np.array([1, 2 ** 32], np.uint64))
 
 
+def _sample_scene(config: GenerateConfig, scenario: ScenarioConfig, obj_asset: meshio.MeshAsset, g: int):
+    """(seed, child streams, scene) of global sample g: the scene exactly as generate builds it."""
+    m, o = config.sample(g)
+    seed = sample_seed(config.config_hash, g)
+    streams = np.random.SeedSequence(seed).spawn(5)
+    k = orientation_step(o, config.orientations, scenario.yaw_step_deg)
+    scene, _ = build_scene(scenario, obj_asset, _seed_int(streams[_SCENE]), config.rig, orientation=k)
+    return seed, streams, scene
+
+
+def trace_sample(config: GenerateConfig, g: int) -> tuple[Any, list[PathSet]]:
+    """The scene of global sample g and its radar paths per view, as generate traces them (the IF
+    of a view is `synthesize_if` of its paths plus the receiver noise)."""
+    e = config.meshes[config.sample(g)[0]]
+    obj_asset = meshio.load_mesh(e.path, name=e.name, **e.hints)
+    _, _, scene = _sample_scene(config, ScenarioConfig(**config.scenario), obj_asset, g)
+    caster = get_backend(config.backend).build(scene)
+    settings = TraceSettings(**config.trace)
+    return scene, [trace_paths(scene, config.rig, pose, settings, backend=caster) for pose in config.rig.views.poses()]
+
+
 def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
     """The per-sample simulation for `config` (g -> arrays); see the module docstring."""
     rig = config.rig
@@ -52,7 +74,6 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
     scenario = ScenarioConfig(**config.scenario)
     settings = TraceSettings(**config.trace)
     poses = rig.views.poses()  # V 4 4
-    chash = config.config_hash
     assets: dict[int, meshio.MeshAsset] = {}
     backend = get_backend(config.backend)
     static = {
@@ -77,13 +98,9 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
         return assets[m]
 
     def simulate(g: int) -> dict[str, Any]:
-        m, o = config.sample(g)
-        seed = sample_seed(chash, g)
-        seq = np.random.SeedSequence(seed)
-        s_scene, _, s_noise, s_gt, s_noise_sar = seq.spawn(5)
-        obj_asset = asset(m)
-        k = orientation_step(o, config.orientations, scenario.yaw_step_deg)
-        scene, _ = build_scene(scenario, obj_asset, _seed_int(s_scene), rig, orientation=k)
+        obj_asset = asset(config.sample(g)[0])
+        seed, streams, scene = _sample_scene(config, scenario, obj_asset, g)
+        s_noise, s_gt, s_noise_sar = streams[_NOISE], streams[_GT], streams[_NOISE_SAR]
         target = scene.by_id(scene.target_ids[0])
         caster = backend.build(scene)
         depth_caster = camera.depth_caster(scene, config.backend)

@@ -2,14 +2,17 @@
 
 A car is a body lofted through rounded cross-sections (one every ~14 cm along its length, closed by flat
 end caps), four revolved wheels sitting in wheel arches, glass sheets lying 4 mm proud of the body
-(windscreen, side windows, rear window) and, optionally, two door mirrors. Every dimension is drawn
-from a per-type range taken from production cars of that class (`CAR_TYPES`), so `make_car(type, seed)`
-is deterministic and realistic.
+(windscreen, side windows, rear window) framed by rubber seals, window openings cut in the body under
+the glass, a dashboard and seats in the cabin and, optionally, two door mirrors. Every dimension is
+drawn from a per-type range taken from production cars of that class (`CAR_TYPES`), so
+`make_car(type, seed)` is deterministic and realistic.
 
 Car frame: x forward (the front bumper at x = +length/2), y to the left, z up, centred in x and y, the
 wheels standing on z = 0. Part names: "body", "glass_front", "glass_rear", "glass_side_l", "glass_side_r",
-"wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr", "mirror_l", "mirror_r"; materials map by name prefix
-(`PART_MATERIALS`, longest prefix wins, everything else is `DEFAULT_MATERIAL`).
+"window_seals", "wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr", "mirror_l", "mirror_r",
+"interior_dashboard", "interior_seats"; materials map by name prefix (`PART_MATERIALS`, longest prefix
+wins, everything else is `DEFAULT_MATERIAL`). Parts named "interior*" are radar scene only, never
+ground truth.
 """
 from __future__ import annotations
 
@@ -21,17 +24,20 @@ import trimesh
 from scipy.interpolate import PchipInterpolator
 
 from ..errors import RimrError
-from .loft import fillet_polyline, loft, mirror_ring, resample_between, revolve_y, sheet
+from .loft import fillet_polyline, loft, mirror_ring, resample_between, revolve_y, sheet, sheet_skirt
 
 log = logging.getLogger(__name__)
 
 #: radar material of every part not matched by `PART_MATERIALS`
 DEFAULT_MATERIAL = "metal"
 #: part-name prefix -> radar material (the sidecar's `materials` table)
-PART_MATERIALS = {"glass": "glass", "wheel": "rubber"}
+PART_MATERIALS = {"glass": "glass", "wheel": "rubber", "window_seals": "rubber", "interior_seats": "upholstery",
+                  "interior_dashboard": "plastic"}
 
 #: glass sheets stand this far off the body surface [m]
 GLASS_OFFSET_M = 0.004
+#: the rubber seal round each sheet reaches this far below the smooth body surface, past the facets [m]
+SEAL_DEPTH_M = 0.008
 #: distance between body cross-sections away from the ends and the arches [m]
 STATION_SPACING_M = 0.14
 #: sides of the wheel polygon
@@ -307,7 +313,7 @@ class _Profiles:
 #: points per corner (both tangent points included) and interior points per straight piece of the
 #: 10-point section polygon of `_Profiles.section`
 _CORNER_PTS = np.array([0, 2, 2, 3, 3, 3, 4, 2, 2, 0])
-_LINE_PTS = np.array([0, 0, 0, 1, 1, 2, 0, 0, 0])
+_LINE_PTS = np.array([0, 0, 0, 1, 1, 6, 1, 0, 1])
 
 
 def _fillet(ctrl: np.ndarray, radii: np.ndarray, scale: int = 1) -> np.ndarray:
@@ -433,8 +439,96 @@ def _spaced(d: np.ndarray, min_gap_m: float) -> np.ndarray:
     return np.array(keep + [d[-1]])
 
 
-def build_car(spec: CarSpec) -> trimesh.Scene:
-    """The car described by `spec` as a scene of named parts (car frame, see the module docstring)."""
+#: slack of `_ray_hits_within` round each triangle [m]: a body vertex exactly below a glass edge (the
+#: sheets end on body stations) counts as under the glass whichever way rounding falls
+EDGE_SLACK_M = 0.0015
+
+
+def _ray_hits_within(origins: np.ndarray, dirs: np.ndarray, mesh: trimesh.Trimesh, max_t: float) -> np.ndarray:
+    """[N] bool: the ray origins[i] + t dirs[i] meets a triangle of `mesh`, grown by `EDGE_SLACK_M`
+    in its plane, for some 0 <= t <= max_t (Moller-Trumbore in float64, every ray against every
+    triangle)."""
+    tri = mesh.triangles
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    twice_area = np.linalg.norm(np.cross(e1, e2), axis=1)
+    # barycentric slack per edge: EDGE_SLACK_M over the height onto that edge
+    tol_u, tol_v, tol_w = (EDGE_SLACK_M * np.linalg.norm(e, axis=1) / twice_area for e in (e2, e1, e2 - e1))
+    pv = np.cross(dirs[:, None, :], e2[None])
+    det = np.einsum("tk,ntk->nt", e1, pv)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = origins[:, None, :] - tri[None, :, 0]
+    u = np.einsum("ntk,ntk->nt", tv, pv) * inv
+    qv = np.cross(tv, e1[None])
+    v = np.einsum("nk,ntk->nt", dirs, qv) * inv
+    t = np.einsum("tk,ntk->nt", e2, qv) * inv
+    hit = ok & (u >= -tol_u) & (v >= -tol_v) & (1 - u - v >= -tol_w) & (t >= 0) & (t <= max_t)
+    return hit.any(axis=1)
+
+
+#: a body vertex whose outward normal meets glass within this distance lies under the glass [m]
+UNDER_GLASS_M = 0.012
+
+
+def _under_glass(points: np.ndarray, normals: np.ndarray, glass: list[trimesh.Trimesh]) -> np.ndarray:
+    """[N] bool: the outward normal at each body point meets a glass sheet within `UNDER_GLASS_M`."""
+    under = np.zeros(len(points), bool)
+    for g in glass:
+        lo, hi = g.bounds[0] - UNDER_GLASS_M, g.bounds[1] + UNDER_GLASS_M
+        near = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+        under[near] |= _ray_hits_within(points[near], normals[near], g, UNDER_GLASS_M)
+    return under
+
+
+def _cut_windows(body: trimesh.Trimesh, glass: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    """The body with its faces under the glass removed, so that the windows open into the cabin.
+
+    A face goes when its corners, its edge midpoints and its centre all lie under a sheet: the
+    corners alone would also take a pillar spanned by one row of faces between two sheets. The rim
+    faces stay, reaching under the glass edges, so no gap opens beside the glass."""
+    cand = np.flatnonzero(_under_glass(body.vertices, body.vertex_normals, glass)[body.faces].all(axis=1))
+    tri = body.triangles[cand]
+    probes = np.concatenate([tri.mean(axis=1), 0.5 * (tri + np.roll(tri, -1, axis=1)).reshape(-1, 3)])
+    nrm = np.concatenate([body.face_normals[cand], np.repeat(body.face_normals[cand], 3, axis=0)])
+    inside = _under_glass(probes, nrm, glass)
+    gone = inside[:len(cand)] & inside[len(cand):].reshape(-1, 3).all(axis=1)
+    keep = np.ones(len(body.faces), bool)
+    keep[cand[gone]] = False
+    return trimesh.Trimesh(body.vertices, body.faces[keep], process=False)
+
+
+def _box(lo, hi) -> trimesh.Trimesh:
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    b = trimesh.creation.box(hi - lo)
+    b.apply_translation((lo + hi) / 2)
+    return trimesh.Trimesh(b.vertices, b.faces, process=False)
+
+
+def _interior(p: _Profiles) -> dict[str, trimesh.Trimesh]:
+    """Dashboard and seats as closed boxes inside the cabin: the dashboard below the windscreen, two
+    front seats, and a rear bench where the cabin is long enough for one (car frame, x = L/2 - d)."""
+    s, x = p.s, (lambda d: p.L / 2 - d)
+    floor = s.clearance_m + 0.12
+    w_cab = p.w_in - 0.05                          # half width clear of the wheel arches and the sides
+    roof = lambda d: float(p.top(d)) - 0.10        # headroom under the roof skin
+    d_dash = p.d_cowl + 0.03
+    dash = _box([x(d_dash + 0.32), -w_cab, floor + 0.40], [x(d_dash), w_cab, p.edge_at(d_dash)[0] - 0.06])
+    seats, d_seat = [], p.d_cowl + 1.00           # front hip point behind the windscreen base
+    end = p.d_deck - 0.05                         # cab back wall, parcel shelf or tailgate
+    rows = [(d_seat, [(-w_cab + 0.02, -0.08), (0.08, w_cab - 0.02)])]
+    if d_seat + 0.85 + 0.40 < end:
+        rows.append((d_seat + 0.85, [(-w_cab + 0.02, w_cab - 0.02)]))
+    for d, spans in rows:
+        top = min(roof(d + 0.38), floor + 0.95)
+        for y0, y1 in spans:
+            seats.append(_box([x(d + 0.25), y0, floor + 0.18], [x(d - 0.25), y1, floor + 0.32]))  # cushion
+            seats.append(_box([x(d + 0.38), y0, floor + 0.32], [x(d + 0.25), y1, top]))           # backrest
+    return {"interior_dashboard": dash, "interior_seats": trimesh.util.concatenate(seats)}
+
+
+def build_car(spec: CarSpec, *, open_windows: bool = True) -> trimesh.Scene:
+    """The car described by `spec` as a scene of named parts (car frame, see the module docstring);
+    `open_windows=False` keeps the body a closed shell behind the glass (for checking the layout)."""
     p = _Profiles(spec)
     spans = _glass_spans(p)
     ends = [e for sp in spans.values() for span in sp for e in span]
@@ -445,15 +539,27 @@ def build_car(spec: CarSpec) -> trimesh.Scene:
     paint, glass_rgba = (*spec.paint, 255), (40, 60, 80, 200)
     parts = {"body": _visual(loft(rings, spec.length_m / 2 - d[::-1]), "metal", paint)}
     # glass rows on body stations: the sheet follows the faceted body, not just the smooth profile
+    seals = []
     for name, sp in spans.items():
         kind, n_u, out = ("side", 4, np.array([0.0, 1.0, 0.0])) if "side" in name else ("top", 6, np.zeros(3))
         rows = [_spaced(d[(d >= a) & (d <= b)], 0.02) for a, b in sp]
-        sheets = [sheet(_glass(p, r, kind, n_u), GLASS_OFFSET_M, out) for r in rows]
-        parts[name] = _visual(trimesh.util.concatenate(sheets), "glass", glass_rgba)
+        grids = [_glass(p, r, kind, n_u) for r in rows]
+        parts[name] = _visual(trimesh.util.concatenate([sheet(g, GLASS_OFFSET_M, out) for g in grids]),
+                              "glass", glass_rgba)
+        seals.extend(sheet_skirt(g, GLASS_OFFSET_M, SEAL_DEPTH_M, out) for g in grids)
     left = parts["glass_side_l"]
     parts["glass_side_r"] = _visual(trimesh.Trimesh(left.vertices * [1.0, -1.0, 1.0], left.faces[:, ::-1],
                                                     process=False), "glass", glass_rgba)
     parts["glass_rear"] = parts.pop("glass_rear")
+    side = [sk for sk in seals if sk.vertices[:, 1].min() > 0.3]  # the left side windows' seals
+    seals += [trimesh.Trimesh(sk.vertices * [1.0, -1.0, 1.0], sk.faces[:, ::-1], process=False) for sk in side]
+    if open_windows:
+        glass = [parts[n] for n in parts if n.startswith("glass")]
+        parts["body"] = _visual(_cut_windows(parts["body"], glass), "metal", paint)
+    parts["window_seals"] = _visual(trimesh.util.concatenate(seals), "rubber", (15, 15, 15, 255))
+    inside = _interior(p)
+    parts["interior_dashboard"] = _visual(inside["interior_dashboard"], "plastic", (20, 20, 22, 255))
+    parts["interior_seats"] = _visual(inside["interior_seats"], "upholstery", (70, 70, 75, 255))
     for tag, x in zip("fr", spec.axle_x_m):
         for side_tag, sgn in (("l", 1.0), ("r", -1.0)):
             w = _wheel(spec.wheel_radius_m, spec.tyre_width_m)
@@ -473,9 +579,11 @@ def build_car(spec: CarSpec) -> trimesh.Scene:
     return scene
 
 
-def make_car(car_type: str, seed: int | list[int] = 0, *, mirrors: bool = True) -> trimesh.Scene:
+def make_car(car_type: str, seed: int | list[int] = 0, *, mirrors: bool = True,
+             open_windows: bool = True) -> trimesh.Scene:
     """A car of `car_type` (one of `CAR_TYPES`) drawn with `numpy.random.default_rng(seed)`."""
-    return build_car(sample_spec(car_type, np.random.default_rng(seed), mirrors=mirrors))
+    return build_car(sample_spec(car_type, np.random.default_rng(seed), mirrors=mirrors),
+                     open_windows=open_windows)
 
 
 #: vertex grid of the exported files [m]: far above float64 noise, so libm or BLAS differences

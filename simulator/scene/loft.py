@@ -79,20 +79,46 @@ def loft(rings: list[np.ndarray], xs: np.ndarray) -> trimesh.Trimesh:
     return mesh
 
 
+def _sheet_normals(grid: np.ndarray, outward: np.ndarray) -> np.ndarray:
+    """[U, V, 3] unit normals of a point grid, turned as `sheet` describes."""
+    nrm = np.cross(np.gradient(grid, axis=0), np.gradient(grid, axis=1))
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    away = outward if outward.any() else grid - np.array([grid[..., 0].mean(), 0.0, 0.6 * grid[..., 2].mean()])
+    return nrm * np.sign(np.sum(nrm * away, axis=-1).mean())
+
+
 def sheet(grid: np.ndarray, offset_m: float, outward: np.ndarray) -> trimesh.Trimesh:
     """Open surface through a [U, V, 3] point grid, moved `offset_m` along its normal, faces turned to
     the side of `outward` [3] (or, when that is zero, away from a point on the x axis at 0.6 of the
     grid's mean height: 'up and out' for a windscreen)."""
-    nrm = np.cross(np.gradient(grid, axis=0), np.gradient(grid, axis=1))
-    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
-    away = outward if outward.any() else grid - np.array([grid[..., 0].mean(), 0.0, 0.6 * grid[..., 2].mean()])
-    nrm *= np.sign(np.sum(nrm * away, axis=-1).mean())
+    nrm = _sheet_normals(grid, outward)
     nu, nv = grid.shape[:2]
     i, j = np.meshgrid(np.arange(nu - 1), np.arange(nv - 1), indexing="ij")
     a, b, c, d = i * nv + j, (i + 1) * nv + j, (i + 1) * nv + j + 1, i * nv + j + 1
     faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
     mesh = trimesh.Trimesh((grid + offset_m * nrm).reshape(-1, 3), faces, process=False)
     if np.sum(mesh.face_normals * nrm.reshape(-1, 3)[faces[:, 0]], axis=1).mean() < 0:
+        mesh.invert()
+    return mesh
+
+
+def sheet_skirt(grid: np.ndarray, offset_m: float, depth_m: float, outward: np.ndarray) -> trimesh.Trimesh:
+    """The band around the edge of `sheet(grid, offset_m, outward)`, from the sheet's rim down to
+    `depth_m` below the grid along the same normals: closes the gap between a sheet and the surface
+    it stands proud of. Faces turned away from the sheet's middle."""
+    nrm = _sheet_normals(grid, outward)
+    nu, nv = grid.shape[:2]
+    ring = [(0, j) for j in range(nv)] + [(i, nv - 1) for i in range(1, nu)] + \
+           [(nu - 1, j) for j in range(nv - 2, -1, -1)] + [(i, 0) for i in range(nu - 2, 0, -1)]
+    ii, jj = np.array(ring).T
+    g, n = grid[ii, jj], nrm[ii, jj]
+    m = len(ring)
+    verts = np.concatenate([g + offset_m * n, g - depth_m * n])
+    k = np.arange(m)
+    a, b, c, d = k, (k + 1) % m, m + (k + 1) % m, m + k
+    faces = np.concatenate([np.stack([a, b, c], -1), np.stack([a, c, d], -1)])
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    if np.sum(mesh.face_normals * (mesh.triangles_center - grid.reshape(-1, 3).mean(axis=0)), axis=1).mean() < 0:
         mesh.invert()
     return mesh
 
