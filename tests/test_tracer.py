@@ -156,6 +156,10 @@ def test_same_inputs_same_bytes_and_threads_do_not_change_them(monkeypatch):
 
 def test_settings_presets_model_record_and_validation():
     assert [trace_settings(p).angular_step_deg for p in ("draft", "default", "high")] == [0.5, 0.25, 0.1]
+    # the presets share their physics (so they converge to one answer) and differ in discretisation
+    physics = ("max_bounces", "diffuse", "edges", "prune_db", "max_range_m", "az_fov_deg", "el_fov_deg")
+    for p in ("draft", "high"):
+        assert all(getattr(trace_settings(p), f) == getattr(trace_settings("default"), f) for f in physics), p
     assert trace_settings("draft").max_bounces == 3  # a trihedral's triple bounce at every preset
     assert trace_settings("high", edges=False).edges is False
     model = scattering_model(RIG, trace_settings("default"))

@@ -129,12 +129,13 @@ class TraceSettings:
         return float(self.angular_step_deg)
 
 
-#: presets: the same finest tube (about 0.03 deg) at every preset; draft and high differ in the
-#: coarse grid, which sets how finely curved surfaces and small features are resolved
+#: presets: the same physics (bounce order, diffuse and edge terms) and the same finest tube (about
+#: 0.03 deg) at every preset, so that they converge to one answer; they differ in the coarse grid,
+#: which sets how finely curved surfaces and small features are resolved
 TRACE_PRESETS = {
-    "draft": TraceSettings(angular_step_deg=0.5, max_bounces=3, refine_levels=3),
+    "draft": TraceSettings(angular_step_deg=0.5, refine_levels=3),
     "default": TraceSettings(),
-    "high": TraceSettings(angular_step_deg=0.1, max_bounces=4, refine_levels=1),
+    "high": TraceSettings(angular_step_deg=0.1, refine_levels=1),
 }
 
 
