@@ -56,8 +56,6 @@ def _one_case(meshes: str, workers: int, quality: str, orientations: int) -> dic
 def _breakdown(meshes: str, quality: str) -> dict:
     """CPU time (all threads of this process) of each stage of one sample of every mesh, the pipeline of
     dataset/generate/sample.py stage by stage; CPU time, unlike wall time, does not grow when others share the cores."""
-    import dataclasses
-
     import numpy as np
 
     from rimr.simulator import camera
@@ -86,7 +84,7 @@ def _breakdown(meshes: str, quality: str) -> dict:
         rng = np.random.default_rng(m)
         for v, pose in enumerate(poses):
             a = time.process_time()
-            paths = trace_paths(scene, rig, pose, dataclasses.replace(settings, seed=v), backend=caster)
+            paths = trace_paths(scene, rig, pose, settings, backend=caster)
             b = time.process_time()
             x = synthesize_if(paths, rig)
             c = time.process_time()

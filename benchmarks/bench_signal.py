@@ -54,7 +54,6 @@ def _timed(fn, repeat: int = 1, clock=time.perf_counter):
 def car_view_paths() -> tuple[PathSet, str]:
     """The paths of one traced view of the first project car at default quality, built as
     dataset/generate/sample.py builds them (read-only use of the generator's pieces)."""
-    import dataclasses
     from pathlib import Path
 
     from rimr.simulator.scene import meshio
@@ -71,7 +70,7 @@ def car_view_paths() -> tuple[PathSet, str]:
     scene, _ = build_scene(scen, asset, sample_seed(config.config_hash, 0), rig, orientation=0)
     caster = get_backend("embree").build(scene)
     pose = rig.views.poses()[0]
-    return trace_paths(scene, rig, pose, dataclasses.replace(settings, seed=0), backend=caster), entry.name
+    return trace_paths(scene, rig, pose, settings, backend=caster), entry.name
 
 
 def _cpu_timed(fn, repeat: int):

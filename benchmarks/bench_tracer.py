@@ -8,16 +8,16 @@ For each mesh (loaded with its folder's sidecar, placed by the `cars` scenario) 
 2. replay exactly those batches through embreex's own `EmbreeScene.run` (float32 arrays ready, same
    thread split) and through Mitsuba's `ray_intersect_preliminary` / `ray_test`;
 3. report rays/s of the whole tracer and of the raw casts, and their ratio (target >= 0.7), in
-   wall time on the default threads and in CPU time on one thread (robust on a loaded machine),
-   and the tracer's time when every view brings a new jitter seed (as dataset generation does).
-Then: time of one car view at the default density, and its growth with ray density and bounces.
+   wall time on the default threads and in CPU time on one thread (robust on a loaded machine).
+   The tracer's time includes everything it does besides casting (tube fields, PO integrals,
+   refinement, edge terms, compaction), so the ratio is the share of its time spent in Embree.
+Then: time of one car view at the default density, and its growth with tube density and bounces.
 Times are the best of `--repeats` interleaved runs on whatever machine runs this; compare ratios, not seconds.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
-import itertools
 import os
 import sys
 import time
@@ -32,7 +32,6 @@ from rimr.simulator.trace.backends.mitsuba import mitsuba_unavailable_reason
 from rimr.simulator.scene.meshio import list_meshes, load_mesh
 from rimr.simulator.radar.rig import load_rig
 from rimr.simulator.scene.scenarios import build_scene, load_scenario
-from rimr.simulator.trace import tracer
 from rimr.simulator.trace.tracer import TraceSettings, trace_paths, trace_settings
 
 
@@ -169,31 +168,20 @@ def bench_mesh(path: Path, rig, settings: TraceSettings, repeats: int, with_mits
     rec = Recorder(caster)
     trace_paths(scene, rig, pose, settings, backend=rec)
     rays = rec.rays
-    seeds = itertools.count(1000)
 
     def trace():
         return trace_paths(scene, rig, pose, settings, backend=caster)
 
-    def trace_new_seed():  # as dataset generation does: every view has its own jitter seed
-        return trace_paths(scene, rig, pose, replace(settings, seed=next(seeds)), backend=caster)
-    def trace_numpy():  # the numpy reference path: the per-hit work as it was before the kernels
-        tracer._FORCE_NUMPY = True
-        try:
-            return trace()
-        finally:
-            tracer._FORCE_NUMPY = False
-    t_trace, t_raw, t_full, t_seed, t_numpy = _best_times([trace, raw_embree(scene, rec.batches, caster.threads),
-                                                           raw_embree(scene, rec.batches, caster.threads, True),
-                                                           trace_new_seed, trace_numpy], repeats)
+    t_trace, t_raw, t_full = _best_times([trace, raw_embree(scene, rec.batches, caster.threads),
+                                          raw_embree(scene, rec.batches, caster.threads, True)], repeats)
     # CPU seconds on one thread (process time): what other processes on a shared machine do to the
     # wall clock does not count, only what they do to the caches
     with _one_thread():
         c_trace, c_raw = _best_times([trace, raw_embree(scene, rec.batches, 1)], repeats, time.process_time)
     row = {"mesh": f"{path.parent.name}/{path.name}", "triangles": len(scene.soup.triangles), "rays": rays, "paths": len(trace()),
            "trace_s": t_trace, "raw_embree_s": t_raw, "ratio_embree": t_raw / t_trace,
-           "raw_full_s": t_full, "ratio_full": t_full / t_trace, "trace_new_seed_s": t_seed,
-           "cpu_trace_s": c_trace, "cpu_raw_s": c_raw, "ratio_cpu": c_raw / c_trace,
-           "numpy_s": t_numpy, "ratio_numpy": t_raw / t_numpy}
+           "raw_full_s": t_full, "ratio_full": t_full / t_trace,
+           "cpu_trace_s": c_trace, "cpu_raw_s": c_raw, "ratio_cpu": c_raw / c_trace}
     if with_mitsuba:
         mcaster = get_backend("mitsuba").build(scene)
         trace_paths(scene, rig, pose, settings, backend=mcaster)  # JIT warm-up
@@ -223,8 +211,8 @@ def main(argv=None) -> int:
           f"{get_backend('embree').build(_tiny_scene()).threads}")
     print("| mesh | triangles | rays cast | paths | tracer s (Mrays/s) | raw embree s (primID) | raw/tracer | "
           "raw embree s (output=1) | raw/tracer | 1 thread CPU s: tracer / raw | raw/tracer | "
-          "tracer s, new seed | numpy path s (before) | raw/numpy | tracer (mitsuba) s | raw mitsuba s | raw/tracer |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "tracer (mitsuba) s | raw mitsuba s | raw/tracer |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     first_scene_path = None
     for folder in folders:
         if not folder.is_dir():
@@ -239,8 +227,7 @@ def main(argv=None) -> int:
             print(f"| {r['mesh']} | {r['triangles']} | {r['rays']} | {r['paths']} | {r['trace_s']:.4f} "
                   f"({r['rays'] / r['trace_s'] / 1e6:.1f}) | {r['raw_embree_s']:.4f} | {r['ratio_embree']:.2f} | "
                   f"{r['raw_full_s']:.4f} | {r['ratio_full']:.2f} | {r['cpu_trace_s']:.4f} / {r['cpu_raw_s']:.4f} | "
-                  f"{r['ratio_cpu']:.2f} | {r['trace_new_seed_s']:.4f} | {r['numpy_s']:.4f} | {r['ratio_numpy']:.2f} | "
-                  f"{m} |", flush=True)
+                  f"{r['ratio_cpu']:.2f} | {m} |", flush=True)
     if first_scene_path is None:
         return 1
     asset = load_mesh(first_scene_path)
@@ -248,7 +235,7 @@ def main(argv=None) -> int:
     caster = get_backend("embree").build(scene)
     pose = rig.views.poses()[0]
     print(f"\n# one view of {first_scene_path.name} (embree): growth with ray density and bounces")
-    print("| step deg | rays/deg^2 | bounces | primary rays | paths | s/view |")
+    print("| step deg | tubes/deg^2 | bounces | primary tubes | paths | s/view |")
     print("|---|---|---|---|---|---|")
     steps = (0.5, 0.25) if args.quick else (0.5, 0.25, 0.125)
     for step in steps:

@@ -161,3 +161,24 @@ def test_fast_sums_path_blocks(monkeypatch):
     d = synthesize_if(paths, rig, method="direct", dtype=np.complex128)
     f = synthesize_if(paths, rig, method="fast", dtype=np.complex128, nthreads=2)
     assert _rel_err(f, d) <= 1e-5
+
+
+def test_the_compiled_pre_pass_comes_from_numbas_cache_in_a_new_process(tmp_path):
+    """Each generate worker is a new process: the IF pre-pass must load from numba's on-disk cache
+    there, not compile again (a closure would miss the cache every time)."""
+    import os
+    import subprocess
+    import sys
+    code = ("from rimr.simulator.radar.rig import load_rig\n"
+            "from rimr.simulator.radar.targets import PointTarget, point_targets\n"
+            "from rimr.simulator.radar.signal import synthesize_if\n"
+            "from rimr.simulator.radar.if_kernels import prepass\n"
+            "rig = load_rig('3drimr-2snap')\n"
+            "synthesize_if(point_targets([PointTarget(4.0, 0.0, 0.0)], rig), rig, nthreads=1)\n"
+            "print(sum(prepass.stats.cache_hits.values()), sum(prepass.stats.cache_misses.values()))\n")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+            for _ in range(2)]
+    first, second = ([int(v) for v in r.stdout.split()] for r in runs)
+    assert first == [0, 1]  # compiled once, written to the cache
+    assert second == [1, 0]  # loaded from it
