@@ -129,8 +129,8 @@ class TraceSettings:
         return float(self.angular_step_deg)
 
 
-#: presets: the same physics (bounce order, diffuse and edge terms) and the same finest tube (about
-#: 0.03 deg) at every preset, so that they converge to one answer; they differ in the coarse grid,
+#: presets: the same physics (bounce order, diffuse and edge terms) and the same finest tube (0.05-0.06
+#: deg) at every preset, so that they converge to one answer; they differ in the coarse grid,
 #: which sets how finely curved surfaces and small features are resolved
 TRACE_PRESETS = {
     "draft": TraceSettings(angular_step_deg=0.5, refine_levels=3),
