@@ -9,6 +9,7 @@ import pytest
 import trimesh
 
 from rimr.simulator.geometry import look_at, transform_points
+from rimr.simulator.radar.paths import PathSet
 from rimr.simulator.radar.rig import load_rig
 from rimr.simulator.radar.targets import PointTarget, point_targets
 from rimr.simulator.scene.materials import get_material
@@ -94,6 +95,28 @@ def test_edge_terms_move_a_turned_plates_edge_returns_as_the_half_plane_does():
     for p in PRESETS:
         with_edges = peak(trace_paths(Scene((plate(5.0, 0.5, yaw),)), RIG, POSE, settings(p, edges=True)))
         assert abs(db(with_edges, po) - want) < 1.0, (p, db(with_edges, po), want)
+
+
+@pytest.mark.parametrize("turn", [12.0, 30.0])
+def test_a_crease_between_facets_returns_their_po_at_every_tube_size(turn):
+    """Two 6 x 40 cm facets meet at a vertical crease that bisects the line of sight, each facet
+    turned turn / 2 away from it, so that no facet faces the radar (a coarse mesh's rounded nose):
+    the return is the two facets' PO, at every preset and at a finer boundary size. (A tube taken as
+    one curved patch across the crease would invent a glint that grows with the tube size.)"""
+    h, w, half = 0.2, 0.06, math.radians(turn / 2)
+    corners = []
+    for side in (1.0, -1.0):  # the crease at (4, 0), facets receding from the radar
+        edge = np.array([4.0 + w * math.sin(half), side * w * math.cos(half)])
+        q = [[4.0, 0.0, 1.0 - h], [*edge, 1.0 - h], [*edge, 1.0 + h], [4.0, 0.0, 1.0 + h]]
+        corners.append(np.array(q if side > 0 else q[::-1], float))
+    want = peak(PathSet.concat([ref.plate_paths(RIG, POSE, c, n=600) for c in corners]))
+    obj = SceneObject(0, "crease", tuple(quad_part(f"f{i}", c, "metal") for i, c in enumerate(corners)))
+    got = {p: db(peak(trace_paths(Scene((obj,)), RIG, POSE, settings(p))), want) for p in PRESETS}
+    got["default, 5 mm"] = db(peak(trace_paths(Scene((obj,)), RIG, POSE, settings("default", refine_size_m=0.005))),
+                              want)
+    # off normal, as for the turned plates: 2 dB of PO; and the tube size may not move it by 1 dB
+    assert all(abs(v) < 2.0 for v in got.values()), got
+    assert max(got.values()) - min(got.values()) < 1.0, got
 
 
 def test_received_power_falls_as_r_to_the_fourth():

@@ -445,6 +445,11 @@ class _Emitter:
         return PathSet(f - view.eye, last - view.eye, interior[idx], amp, obj[idx], local[idx], bounces[idx], kind)
 
 
+#: a tube whose corner normals stay within this of its quad's normal [deg] is a curved patch (a smooth
+#: surface, or a mesh's facets fine enough to stand for one); beyond it the facets meet at a crease,
+#: which is cut like any boundary, so a coarse mesh returns its facets' PO whatever the tube size (a
+#: curved patch across a crease would make up a glint whose strength follows the tube size)
+SMOOTH_DEG = 4.0
 #: a footprint whose corner phases spread over more than this [rad] is written as terms at its
 #: (sub-cells') vertices and edges, the exact divided-difference form of its integral, so that each
 #: term's phase follows the frequency across the sweep (inside a surface the terms of neighbours
@@ -560,7 +565,7 @@ def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tupl
         ridx = _lookup(key, (corner_id[tubes.cell] << _CODE_BITS) | tubes.code[:, None])
         status, cen, eu, ev, nq, area = kern.classify_tubes(
             ridx, valid, tri, p, nrm, tab.obj, tab.mat, ret, plane_tol, math.cos(math.radians(10.0)),
-            math.cos(math.radians(45.0)))
+            math.cos(math.radians(SMOOTH_DEG)))
         lin_ray = length + t
         boundary = status == kern.BOUNDARY
         if final:
@@ -571,13 +576,16 @@ def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tupl
             reach = np.where(hit, lin_ray[np.maximum(ridx, 0)], 0.0).max(axis=1)
             fine = boundary & (reach * cell_angle <= st.refine_size_m)
             refine[tubes.cell[boundary & ~fine]] = True
-            # a tube too curved for its sub-cells to follow is split too
+            # a curved tube is split like a boundary while wider than refine_size_m, so that every
+            # preset takes a curved surface (or a mesh's facets and creases) as patches of one size,
+            # and further while too curved for its sub-cells to follow
             shape = np.nonzero(status == kern.SHAPE)[0]
             if len(shape):
                 r = ridx[shape]
                 ba, bb = kern.bulge(p[r], nrm[r], nq[shape])
                 bend = view.k * 2.0 * np.abs(0.25 * (ba + bb))
-                refine[tubes.cell[shape[bend > MAX_SUBCELLS ** 2 * QUADRATIC_RAD]]] = True
+                wide = reach[shape] * cell_angle > st.refine_size_m
+                refine[tubes.cell[shape[wide | (bend > MAX_SUBCELLS ** 2 * QUADRATIC_RAD)]]] = True
         # a curved tube (one object and material, normals within 45 degrees) is regular too: its
         # footprint is the curved patch that its corners' normals describe (`kernels.bulge`)
         good = (status == kern.REGULAR) | (status == kern.SHAPE)
