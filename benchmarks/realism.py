@@ -124,7 +124,7 @@ def run(out: Path, mesh_paths: list[str], presets: tuple[str, ...]) -> None:
     files = [f for p in mesh_paths for f in (list_meshes(p) if Path(p).is_dir() else [Path(p)])]
     for path in files:
         asset = load_mesh(path)
-        key = f"{Path(path).parent.name}/{asset.name}"
+        key = f"{Path(path).resolve().parent.parent.name}/{Path(path).resolve().parent.name}/{asset.name}"
         todo = [(v, p) for v in range(rig.views.count) for p in presets if (key, v, p) not in done]
         if not todo:
             continue

@@ -75,7 +75,14 @@ def test_embree_and_mitsuba_agree():
     same = ha.triangle == hb.triangle
     # rays through a shared edge may pick either neighbour; they still agree on the distance
     assert same.mean() > 0.999
-    assert np.max(np.abs(ha.t[ha.hit] - hb.t[hb.hit])) < 1e-4
+    # Mitsuba's float32 ray-triangle test is not watertight: a ray exactly through the edge that two
+    # triangles share can miss both (Embree's is). Such a ray is rare, and moved by a micrometre it
+    # must agree like every other.
+    off = np.flatnonzero(ha.hit & (np.abs(ha.t - hb.t) >= 1e-4))
+    assert len(off) <= 2, off
+    for i in off:
+        nudged = o[[i]] + [0.0, 0.0, 1e-6]
+        assert abs(a.intersect(nudged, d[[i]]).t[0] - b.intersect(nudged, d[[i]]).t[0]) < 1e-4, i
     assert np.array_equal(ha.object_id, hb.object_id)
     tmax = np.full(len(o), 4.0)
     assert np.mean(a.occluded(o, d, tmax) == b.occluded(o, d, tmax)) > 0.999

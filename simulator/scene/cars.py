@@ -38,6 +38,9 @@ PART_MATERIALS = {"glass": "glass", "wheel": "rubber", "window_seals": "rubber",
 GLASS_OFFSET_M = 0.004
 #: the rubber seal round each sheet reaches this far below the smooth body surface, past the facets [m]
 SEAL_DEPTH_M = 0.008
+#: ... and flares out by this at its foot, past the window opening (which may reach `EDGE_SLACK_M`
+#: beyond the glass edge) [m]
+SEAL_FLARE_M = 0.004
 #: distance between body cross-sections away from the ends and the arches [m]
 STATION_SPACING_M = 0.14
 #: sides of the wheel polygon
@@ -546,7 +549,7 @@ def build_car(spec: CarSpec, *, open_windows: bool = True) -> trimesh.Scene:
         grids = [_glass(p, r, kind, n_u) for r in rows]
         parts[name] = _visual(trimesh.util.concatenate([sheet(g, GLASS_OFFSET_M, out) for g in grids]),
                               "glass", glass_rgba)
-        seals.extend(sheet_skirt(g, GLASS_OFFSET_M, SEAL_DEPTH_M, out) for g in grids)
+        seals.extend(sheet_skirt(g, GLASS_OFFSET_M, SEAL_DEPTH_M, out, SEAL_FLARE_M) for g in grids)
     left = parts["glass_side_l"]
     parts["glass_side_r"] = _visual(trimesh.Trimesh(left.vertices * [1.0, -1.0, 1.0], left.faces[:, ::-1],
                                                     process=False), "glass", glass_rgba)

@@ -102,18 +102,24 @@ def sheet(grid: np.ndarray, offset_m: float, outward: np.ndarray) -> trimesh.Tri
     return mesh
 
 
-def sheet_skirt(grid: np.ndarray, offset_m: float, depth_m: float, outward: np.ndarray) -> trimesh.Trimesh:
+def sheet_skirt(grid: np.ndarray, offset_m: float, depth_m: float, outward: np.ndarray,
+                flare_m: float = 0.0) -> trimesh.Trimesh:
     """The band around the edge of `sheet(grid, offset_m, outward)`, from the sheet's rim down to
-    `depth_m` below the grid along the same normals: closes the gap between a sheet and the surface
-    it stands proud of. Faces turned away from the sheet's middle."""
+    `depth_m` below the grid along the same normals, its lower edge moved `flare_m` outward along the
+    surface (away from the sheet's middle): closes the gap between a sheet and the surface it stands
+    proud of, and covers a surface opening that reaches up to `flare_m` past the sheet's edge. Faces
+    turned away from the sheet's middle."""
     nrm = _sheet_normals(grid, outward)
     nu, nv = grid.shape[:2]
     ring = [(0, j) for j in range(nv)] + [(i, nv - 1) for i in range(1, nu)] + \
            [(nu - 1, j) for j in range(nv - 2, -1, -1)] + [(i, 0) for i in range(nu - 2, 0, -1)]
     ii, jj = np.array(ring).T
     g, n = grid[ii, jj], nrm[ii, jj]
+    away = g - grid.reshape(-1, 3).mean(axis=0)
+    away -= np.sum(away * n, axis=1, keepdims=True) * n
+    away /= np.linalg.norm(away, axis=1, keepdims=True)
     m = len(ring)
-    verts = np.concatenate([g + offset_m * n, g - depth_m * n])
+    verts = np.concatenate([g + offset_m * n, g - depth_m * n + flare_m * away])
     k = np.arange(m)
     a, b, c, d = k, (k + 1) % m, m + (k + 1) % m, m + k
     faces = np.concatenate([np.stack([a, b, c], -1), np.stack([a, c, d], -1)])
