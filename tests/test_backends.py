@@ -78,7 +78,8 @@ def test_embree_and_mitsuba_agree():
     # Mitsuba's float32 ray-triangle test is not watertight: a ray exactly through the edge that two
     # triangles share can miss both (Embree's is). Such a ray is rare, and moved by a micrometre it
     # must agree like every other.
-    off = np.flatnonzero(ha.hit & (np.abs(ha.t - hb.t) >= 1e-4))
+    gap = np.abs(np.where(ha.hit, ha.t, 0.0) - np.where(hb.hit, hb.t, 0.0))
+    off = np.flatnonzero(gap >= 1e-4)
     assert len(off) <= 2, off
     for i in off:
         nudged = o[[i]] + [0.0, 0.0, 1e-6]
