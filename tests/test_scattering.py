@@ -112,11 +112,12 @@ def test_a_crease_between_facets_returns_their_po_at_every_tube_size(turn):
     want = peak(PathSet.concat([ref.plate_paths(RIG, POSE, c, n=600) for c in corners]))
     obj = SceneObject(0, "crease", tuple(quad_part(f"f{i}", c, "metal") for i, c in enumerate(corners)))
     got = {p: db(peak(trace_paths(Scene((obj,)), RIG, POSE, settings(p))), want) for p in PRESETS}
-    got["default, 5 mm"] = db(peak(trace_paths(Scene((obj,)), RIG, POSE, settings("default", refine_size_m=0.005))),
-                              want)
-    # off normal, as for the turned plates: 2 dB of PO; and the tube size may not move it by 1 dB
+    # off normal, as for the turned plates: 2 dB of PO, and the presets within 1 dB of each other
     assert all(abs(v) < 2.0 for v in got.values()), got
     assert max(got.values()) - min(got.values()) < 1.0, got
+    # the cut along the crease converges to PO as the boundary tubes shrink
+    fine = db(peak(trace_paths(Scene((obj,)), RIG, POSE, settings("default", refine_size_m=0.003))), want)
+    assert abs(fine) < 0.5, (fine, got)
 
 
 def test_received_power_falls_as_r_to_the_fourth():

@@ -155,7 +155,7 @@ def test_same_inputs_same_bytes_and_threads_do_not_change_them(monkeypatch):
 
 
 def test_settings_presets_model_record_and_validation():
-    assert [trace_settings(p).angular_step_deg for p in ("draft", "default", "high")] == [0.5, 0.25, 0.1]
+    assert [trace_settings(p).angular_step_deg for p in ("draft", "default", "high")] == [0.5, 0.25, 0.125]
     # the presets share their physics (so they converge to one answer) and differ in discretisation
     physics = ("max_bounces", "diffuse", "edges", "prune_db", "max_range_m", "az_fov_deg", "el_fov_deg")
     for p in ("draft", "high"):

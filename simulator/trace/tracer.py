@@ -129,13 +129,13 @@ class TraceSettings:
         return float(self.angular_step_deg)
 
 
-#: presets: the same physics (bounce order, diffuse and edge terms) and the same finest tube (0.05-0.06
-#: deg) at every preset, so that they converge to one answer; they differ in the coarse grid,
-#: which sets how finely curved surfaces and small features are resolved
+#: presets: the same physics (bounce order, diffuse and edge terms) at every preset, and grids that nest
+#: in one lattice and refine to the same finest tubes (0.0625 deg), so that they converge to one
+#: answer; they differ in the coarse grid, which sets how well small or thin objects are found
 TRACE_PRESETS = {
     "draft": TraceSettings(angular_step_deg=0.5, refine_levels=3),
     "default": TraceSettings(),
-    "high": TraceSettings(angular_step_deg=0.1, refine_levels=1),
+    "high": TraceSettings(angular_step_deg=0.125, refine_levels=1),
 }
 
 
