@@ -4,6 +4,8 @@ from __future__ import annotations
 import contextlib
 import importlib
 import logging
+import math
+import re
 import signal
 import sys
 import threading
@@ -51,8 +53,38 @@ def _noting_ctrl_c():
             signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+#: the last line of a traceback that torch's DataLoader puts into the message of an exception it
+#: re-raises from a worker process: "package.module.ErrorType: message"
+_WORKER_TRACEBACK = re.compile(r"\nOriginal Traceback \(most recent call last\):\n")
+_QUALIFIED_ERROR = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt): ")
+
+
+def error_message(exc: BaseException) -> str:
+    """The one line a user sees for a bad-input exception.
+
+    A DataLoader worker's exception arrives with the worker's traceback in its message; the line
+    shown is then the worker's own message. An OSError names its file. Only the first line of a
+    message is shown."""
+    if isinstance(exc, KeyError) and exc.args:
+        text = str(exc.args[0])
+    elif isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        target = f" -> {exc.filename2}" if exc.filename2 is not None else ""
+        text = f"{exc.filename}{target}: {exc.strerror}"
+    else:
+        text = str(exc)
+    if _WORKER_TRACEBACK.search(text):
+        last = [line for line in text.splitlines() if line.strip()][-1]
+        text = _QUALIFIED_ERROR.sub("", last)
+    lines = text.strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
 def run_cli(group: click.Group, prog: str, argv: list[str] | None = None) -> None:
-    """Run a click group; bad input becomes one line on stderr and exit status 2; Ctrl-C exits 130."""
+    """Run a click group; bad input becomes one line on stderr and exit status 2; Ctrl-C exits 130.
+
+    Bad input is a RimrError, an unknown registry name (KeyError), any OSError (a missing,
+    unreadable or misplaced file), or a usage error of the command line (an unknown option, a
+    number out of its range), which names the option."""
     logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s", stream=sys.stderr)
     try:
         with _noting_ctrl_c():
@@ -61,15 +93,50 @@ def run_cli(group: click.Group, prog: str, argv: list[str] | None = None) -> Non
         click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)
     except click.ClickException as exc:
-        exc.show()
+        lines = exc.format_message().strip().splitlines() or [type(exc).__name__]
+        click.echo(f"{prog}: error: {lines[0]}", err=True)
         sys.exit(exc.exit_code)
     except KeyboardInterrupt:
         click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)
-    except (RimrError, KeyError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        click.echo(f"{prog}: error: {msg}", err=True)
+    except (RimrError, KeyError, OSError) as exc:
+        click.echo(f"{prog}: error: {error_message(exc)}", err=True)
         sys.exit(EXIT_BAD_INPUT)
+
+
+class Number(click.ParamType):
+    """An integer or a finite float within bounds; a value outside them is a usage error that names
+    the option and the bound ("--workers must be >= 1, got 0")."""
+
+    def __init__(self, kind: type = int, low: float | None = None, high: float | None = None,
+                 low_open: bool = False, high_open: bool = False) -> None:
+        self.kind, self.low, self.high, self.low_open, self.high_open = kind, low, high, low_open, high_open
+        self.name = "integer" if kind is int else "number"
+
+    def convert(self, value, param, ctx):
+        number = (click.INT if self.kind is int else click.FLOAT).convert(value, param, ctx)
+        option = param.opts[0] if param is not None and param.opts else "value"
+        if not math.isfinite(number):
+            raise click.UsageError(f"{option} must be a finite number, got {value}", ctx)
+        if self.low is not None and (number < self.low or (self.low_open and number == self.low)):
+            raise click.UsageError(f"{option} must be {'>' if self.low_open else '>='} {self.low:g}, got {number:g}",
+                                   ctx)
+        if self.high is not None and (number > self.high or (self.high_open and number == self.high)):
+            raise click.UsageError(f"{option} must be {'<' if self.high_open else '<='} {self.high:g}, got "
+                                   f"{number:g}", ctx)
+        return number
+
+
+#: counts that must be at least 1 (orientations, workers, batch sizes, steps, shards)
+POSITIVE_INT = Number(int, 1)
+#: seeds, indices and counts that may be 0 (DataLoader workers, figures)
+NON_NEGATIVE_INT = Number(int, 0)
+
+
+def finite_float(low: float | None = None, high: float | None = None, *, min_open: bool = False,
+                max_open: bool = False) -> Number:
+    """A finite float option within [low, high] (open ends as asked)."""
+    return Number(float, low, high, min_open, max_open)
 
 
 class LazyGroup(click.Group):

@@ -27,6 +27,8 @@ from rimr.models.stages import get_stage, load_checkpoint
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file
 
+from .common import NON_NEGATIVE_INT
+
 
 def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample: int, device: str = "auto",
                        seed: int = 0) -> dict[str, np.ndarray]:
@@ -60,7 +62,7 @@ def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample:
 @click.option("--stage2", "stage2_ckpt", required=True, type=click.Path(path_type=Path), help="Stage-2 checkpoint.pt.")
 @click.option("--input", "input_path", required=True, type=click.Path(path_type=Path),
               help="A capture folder (captures.toml) or a dataset folder.")
-@click.option("--sample", type=int, default=0, show_default=True, help="Sample index in the input.")
+@click.option("--sample", type=NON_NEGATIVE_INT, default=0, show_default=True, help="Sample index in the input.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PLY file to write.")
 @click.option("--preview", type=click.Path(path_type=Path), default=None, help="PNG of depth views and clouds.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)

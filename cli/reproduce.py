@@ -29,6 +29,7 @@ from rimr.simulator.presets import PresetKind, build_dataclass, load
 from rimr.simulator.provenance import (BACKEND_LIBRARIES, CONSTRAINTS_FILE, REPO_ROOT, SHARD_LIBRARIES,
                                        TRAINING_LIBRARIES, code_revision, constraint_differences, library_versions)
 
+from .common import NON_NEGATIVE_INT, POSITIVE_INT
 from .sim import cli as sim_cli
 
 EXPERIMENTS = ("cars", "lbox")
@@ -175,8 +176,8 @@ def _rimr(args: list[str]) -> None:
               help="smoke: minutes (CI); small: <= ~2 h on a 2-core CPU; paper: the paper's sizes (GPU).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Folder for data, runs and report.md.")
 @click.option("--meshes", default=None, help="Mesh folder [default: the plan's, e.g. assets/cars].")
-@click.option("--workers", type=int, default=2, show_default=True, help="Generation worker processes.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workers", type=POSITIVE_INT, default=2, show_default=True, help="Generation worker processes.")
+@click.option("--seed", type=NON_NEGATIVE_INT, default=0, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> None:
     """Generate the dataset, train Stage 1, predict depth, train the Stage-2 variants, evaluate, report."""

@@ -10,6 +10,8 @@ import click
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_bytes
 
+from .common import NON_NEGATIVE_INT, POSITIVE_INT
+
 log = logging.getLogger(__name__)
 
 SIDECAR = "meshes.toml"
@@ -66,8 +68,6 @@ def car_files(count: int, seed: int, types: list[str], command: str) -> dict[str
     `make_car(types[i % len(types)], seed=[seed, i])`; named by type when each type appears once."""
     from rimr.simulator.scene.cars import DEFAULT_MATERIAL, PART_MATERIALS, glb_bytes, make_car
 
-    if count < 1:
-        raise RimrError(f"--count must be >= 1, got {count}")
     if seed < 0:
         raise RimrError(f"--seed must be >= 0, got {seed}")
     files, entries, notes = {}, {}, {}
@@ -104,8 +104,8 @@ def assets() -> None:
 
 
 @assets.command("cars")
-@click.option("--count", type=int, default=8, show_default=True, help="number of cars")
-@click.option("--seed", type=int, default=0, show_default=True, help="random seed (car i uses [seed, i])")
+@click.option("--count", type=POSITIVE_INT, default=8, show_default=True, help="number of cars")
+@click.option("--seed", type=NON_NEGATIVE_INT, default=0, show_default=True, help="random seed (car i uses [seed, i])")
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="output folder")
 @click.option("--types", "types_", default=None,
               help="comma-separated car types to cycle through (default: all eight)")
@@ -114,8 +114,6 @@ def cars_command(count: int, seed: int, out: Path, types_: str | None, overwrite
     """Write COUNT procedural cars (cycling through the types) and their sidecar to OUT."""
     from rimr.simulator.scene.cars import car_types
 
-    if count < 1:
-        raise RimrError(f"--count must be >= 1, got {count}")
     known = car_types()
     types = known if types_ is None else [t.strip() for t in types_.split(",") if t.strip()]
     bad = [t for t in types if t not in known]

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import click
 
+from .common import NON_NEGATIVE_INT
+
 
 @click.command("import-captures")
 @click.argument("folder", type=click.Path(path_type=Path))
@@ -25,7 +27,7 @@ def import_captures_command(folder: Path, out: Path, overwrite: bool) -> None:
 @click.command("export-captures")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path), help="capture folder to write")
-@click.option("--sample", "samples", multiple=True, type=int, help="sample index (repeatable; default all)")
+@click.option("--sample", "samples", multiple=True, type=NON_NEGATIVE_INT, help="sample index (repeatable; default all)")
 @click.option("--depth-format", type=click.Choice(["png", "npy"]), default="png", show_default=True)
 def export_captures_command(dataset: Path, out: Path, samples: tuple[int, ...], depth_format: str) -> None:
     """Write dataset samples as DCA1000 captures + depth images + poses (what a real rig records)."""

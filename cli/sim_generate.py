@@ -10,7 +10,7 @@ import click
 
 from rimr.simulator.errors import RimrError
 
-from .common import raise_if_interrupted
+from .common import NON_NEGATIVE_INT, POSITIVE_INT, finite_float, raise_if_interrupted
 
 
 class _Progress:
@@ -45,33 +45,33 @@ class _Progress:
               help="Mesh files or folders (a folder's meshes.toml lists its meshes); repeatable.")
 @click.argument("more_meshes", nargs=-1, type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Dataset folder to write.")
-@click.option("--orientations", type=int, default=None,
+@click.option("--orientations", type=POSITIVE_INT, default=None,
               help="Poses per mesh [default: 4; 500 with --split paper].")
-@click.option("--views", type=int, default=None, help="Radar+camera views per sample [default: the rig's].")
+@click.option("--views", type=POSITIVE_INT, default=None, help="Radar+camera views per sample [default: the rig's].")
 @click.option("--rig", default="3drimr-2snap", show_default=True, help="Rig preset or TOML file.")
 @click.option("--scenario", default="cars", show_default=True, help="Scenario preset or TOML file.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--workers", type=int, default=None,
+@click.option("--seed", type=NON_NEGATIVE_INT, default=0, show_default=True)
+@click.option("--workers", type=POSITIVE_INT, default=None,
               help="Worker processes [default: the usable CPUs, at most 8].")
-@click.option("--shard-size", type=int, default=16, show_default=True,
+@click.option("--shard-size", type=POSITIVE_INT, default=16, show_default=True,
               help="Samples per shard (the unit of resume).")
 @click.option("--quality", type=click.Choice(["draft", "default", "high"]), default="default",
               show_default=True, help="Ray density and bounces.")
 @click.option("--backend", type=click.Choice(["embree", "mitsuba"]), default="embree", show_default=True,
               help="Ray-cast library of the radar tracer and the depth camera (Mitsuba: cuda on a GPU, else llvm).")
-@click.option("--num-shards", type=int, default=1, show_default=True,
+@click.option("--num-shards", type=POSITIVE_INT, default=1, show_default=True,
               help="Split the run into K parts (e.g. one per machine) ...")
-@click.option("--shard-index", type=int, default=0, show_default=True, help="... and make part I.")
+@click.option("--shard-index", type=NON_NEGATIVE_INT, default=0, show_default=True, help="... and make part I.")
 @click.option("--split", "split_preset", type=click.Choice(["paper"]), default=None,
               help="Train/test split preset: paper = 300 train + 200 test orientations per mesh.")
-@click.option("--test-fraction", type=float, default=0.2, show_default=True,
+@click.option("--test-fraction", type=finite_float(0.0, 1.0, max_open=True), default=0.2, show_default=True,
               help="Share of orientations in the test split (without --split).")
 @click.option("--cache-cubes", is_flag=True, help="Also store radar cubes (float16, about 2 MB per view).")
 @click.option("--sar-reference", is_flag=True,
               help="Also store the full-scale 3drimr-sar IF as radar_sar/* (about 3 MB per view).")
-@click.option("--gt-points", type=int, default=4096, show_default=True, help="GT surface points per sample.")
+@click.option("--gt-points", type=POSITIVE_INT, default=4096, show_default=True, help="GT surface points per sample.")
 @click.option("--category", default=None, help="Override the category of every mesh.")
-@click.option("--scale-to-m", type=float, default=None, help="Override the file-unit-to-metre scale.")
+@click.option("--scale-to-m", type=finite_float(0.0, min_open=True), default=None, help="Override the file-unit-to-metre scale.")
 @click.option("--up", default=None, help="Override the up axis of the mesh files (x, -y, ...).")
 @click.option("--forward", default=None, help="Override the forward (length) axis of the mesh files.")
 def generate_command(meshes, more_meshes, out, orientations, views, rig, scenario, seed, workers, shard_size,
@@ -149,7 +149,7 @@ def inspect_command(dataset, quick) -> None:
 
 @click.command("preview")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--sample", "index", type=int, default=0, show_default=True, help="Sample index.")
+@click.option("--sample", "index", type=NON_NEGATIVE_INT, default=0, show_default=True, help="Sample index.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG file to write.")
 def preview_command(dataset, index, out) -> None:
     """One picture of a sample: rig layout, radar cubes, depth images, GT and back-projected clouds."""

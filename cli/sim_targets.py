@@ -9,6 +9,8 @@ from pathlib import Path
 import click
 import numpy as np
 
+from .common import NON_NEGATIVE_INT
+
 SHARD_NAME = "shard-00000.h5"
 CAPTURE_NAME = "capture.bin"
 
@@ -49,7 +51,7 @@ def simulate_targets(targets, rig, *, seed: int, noise: bool, adc: bool) -> np.n
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Output dataset folder (created).")
 @click.option("--dca1000", is_flag=True, help="Also write capture.bin + capture.json as a DCA1000EVM records it.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the thermal noise.")
+@click.option("--seed", default=0, show_default=True, type=NON_NEGATIVE_INT, help="Seed of the thermal noise.")
 @click.option("--no-noise", is_flag=True, help="Leave out thermal noise.")
 @click.option("--no-adc", is_flag=True, help="Leave out int16 ADC quantisation (and clipping).")
 def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no_adc) -> None:

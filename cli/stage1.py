@@ -16,6 +16,7 @@ from rimr.models.stage1_task import resize_depth
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_json, write_text
 
+from .common import NON_NEGATIVE_INT, POSITIVE_INT, finite_float
 from .stages import Inference, StageCommands, positive
 
 #: the paper's Table I (medians on its own data; HawkEye's row is the mean of its three settings)
@@ -30,12 +31,12 @@ COLUMNS = [("ranging_error_m", "ranging", "m"), ("length_error_m", "length", "m"
 
 #: inference settings of the checkpoint's [task] that predict and evaluate may change
 _TASK_OPTIONS = [
-    click.option("--min-depth-m", type=float, default=None,
+    click.option("--min-depth-m", type=finite_float(0.0), default=None,
                  help="Predicted depth below this is no surface [default: task.foreground_min_m of the checkpoint]."),
-    click.option("--flying-pixel-jump-m", type=float, default=None,
+    click.option("--flying-pixel-jump-m", type=finite_float(0.0), default=None,
                  help="Drop predicted silhouette pixels this far in front of a neighbour (0 = off) "
                       "[default: task.flying_pixel_jump_m of the checkpoint]."),
-    click.option("--workers", type=int, default=1, show_default=True, help="DataLoader worker processes."),
+    click.option("--workers", type=NON_NEGATIVE_INT, default=1, show_default=True, help="DataLoader worker processes."),
 ]
 
 
@@ -175,7 +176,7 @@ COMMANDS = StageCommands(
                      show_default=True, help="How the classical baseline detects peaks."),
         click.option("--tolerance", type=float, default=0.2, show_default=True,
                      help="Depth agreement [m] for a pixel to count as matched."),
-        click.option("--max-items", type=int, default=None, help="Score only the first N views."),
+        click.option("--max-items", type=POSITIVE_INT, default=None, help="Score only the first N views."),
         *_TASK_OPTIONS],
     evaluate_help="HawkEye's metrics for the model and the classical CFAR baseline, beside the paper's rows.",
 )

@@ -15,6 +15,7 @@ from rimr.models.stage2_networks import VARIANTS
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_json, write_text
 
+from .common import NON_NEGATIVE_INT, POSITIVE_INT
 from .stages import Inference, StageCommands
 
 #: the paper's Table II (its own data; voxel size and F-score threshold are not stated there)
@@ -156,8 +157,6 @@ def markdown_table(results: dict) -> str:
 
 def evaluate(inference: Inference, checkpoints: list[Path], data: Path, split: str | None, folder: Path | None,
              options: dict) -> None:
-    if options["output_points"] is not None and options["output_points"] < 1:
-        raise RimrError(f"--output-points must be >= 1, got {options['output_points']}")
     results = evaluate_clouds(inference, checkpoints, data, split, _sizes(options["voxel_sizes"], "--voxel-sizes"),
                               _sizes(options["thresholds"], "--thresholds"), options["output_points"])
     table = markdown_table(results)
@@ -190,7 +189,7 @@ COMMANDS = StageCommands(
     predict=predict, predict_split="test",
     predict_options=[
         click.option("--with-input", is_flag=True, help="Also write the coarse input and the GT cloud of each sample."),
-        click.option("--figures", type=int, default=0, show_default=True,
+        click.option("--figures", type=NON_NEGATIVE_INT, default=0, show_default=True,
                      help="Also draw input | output | GT figures (3-D, front, left, top) for the first N samples."),
     ],
     predict_help="Write one PLY per sample (world frame, metres): the dense cloud G_p2p makes from the four views.",
@@ -198,7 +197,7 @@ COMMANDS = StageCommands(
     evaluate_options=[
         click.option("--voxel-sizes", default="0.05,0.1,0.2", show_default=True, help="IoU voxel edges, metres."),
         click.option("--thresholds", default="0.02,0.05,0.1", show_default=True, help="F-score thresholds, metres."),
-        click.option("--output-points", type=int, default=None,
+        click.option("--output-points", type=POSITIVE_INT, default=None,
                      help="Randomly resample every output to this many points (compare at equal density)."),
     ],
     evaluate_help="Chamfer, voxel IoU and F-score of each checkpoint and of the coarse input, beside the "

@@ -29,7 +29,7 @@ from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_folder
 
-from .common import raise_if_interrupted
+from .common import POSITIVE_INT, raise_if_interrupted
 
 #: what a run folder holds (the trainer writes these); any of them means the folder holds a run
 RUN_FILES = ("checkpoint.pt", "log.csv", "config.json", "tb", "images")
@@ -178,26 +178,24 @@ def train_command(spec: StageCommands) -> click.Command:
                      help="Override a config value, e.g. --set optim.epochs=50 (repeatable)."),
         click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt with the configuration stored there."),
         click.option("--overwrite", is_flag=True, help="Remove the run in RUN and start afresh."),
-        click.option("--max-steps", type=int, default=None, help="Stop after this many steps in total."),
+        click.option("--max-steps", type=POSITIVE_INT, default=None, help="Stop after this many steps in total."),
         click.option("--split", default="train", show_default=True, help="Split to train on (train, test, all)."),
     ]
     doc = f"Train {stage.name}: {stage.title}."
     return click.command(stage.name, help=doc)(_with(options + spec.train_options, run))
 
 
-def _check_inputs(checkpoints: list[Path], batch_size: int) -> None:
+def _check_inputs(checkpoints: list[Path]) -> None:
     for path in checkpoints:
         if not path.is_file():
             raise RimrError(f"{path}: checkpoint not found")
-    if batch_size < 1:
-        raise RimrError(f"--batch-size must be >= 1, got {batch_size}")
 
 
 def _inference_options(batch_size: int) -> list:
     return [
         click.option("--data", required=True, type=click.Path(path_type=Path),
                      help="Dataset folder (or a Stage-1 prediction folder for stage 2)."),
-        click.option("--batch-size", type=int, default=batch_size, show_default=True),
+        click.option("--batch-size", type=POSITIVE_INT, default=batch_size, show_default=True),
         click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True),
         click.option("--overwrite", is_flag=True, help="Replace a non-empty --out."),
     ]
@@ -207,7 +205,7 @@ def predict_command(spec: StageCommands) -> click.Command:
     stage = get_stage(spec.stage)
 
     def run(checkpoint, data, out, split, batch_size, device, overwrite, **options) -> None:
-        _check_inputs([checkpoint], batch_size)
+        _check_inputs([checkpoint])
         with output_folder(out, overwrite) as folder:
             inference = Inference(stage, choose_device(device), batch_size)
             spec.predict(inference, checkpoint, data, None if split == "all" else split, folder, options)
@@ -227,7 +225,7 @@ def evaluate_command(spec: StageCommands) -> click.Command:
 
     def run(checkpoints, data, out, split, batch_size, device, overwrite, more_checkpoints=(), **options) -> None:
         paths = list(checkpoints) + list(more_checkpoints)
-        _check_inputs(paths, batch_size)
+        _check_inputs(paths)
         inference = Inference(stage, choose_device(device), batch_size)
         split = None if split == "all" else split
         if out is None:
