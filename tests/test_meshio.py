@@ -147,3 +147,144 @@ def test_fresnel_known_values_and_registry():
     assert {"metal", "glass", "rubber", "asphalt", "concrete", "cardboard"} <= set(material_names())
     with pytest.raises(KeyError, match="cardboard"):
         get_material("kryptonite")
+
+
+# -- bad files, OBJ names, categories, upright, axes hints, material precedence, interior parts ---------
+def test_an_obj_keeps_its_object_group_and_material_names_without_its_mtl(tmp_path):
+    (tmp_path / "car.obj").write_text(
+        "mtllib missing.mtl\no body\nv -2 -0.9 0\nv 2 -0.9 0\nv 2 0.9 0\nv -2 0.9 1.4\nusemtl Paint\nf 1 2 3 4\n"
+        "o wheel_fl\nv 1 0.8 0\nv 1.5 0.8 0\nv 1 0.8 0.5\nusemtl Tire\nf -3 -2 -1\n"
+        "g glass_front\nusemtl Clear\nf 5 6 7\n")
+    asset = load_mesh(tmp_path / "car.obj", check_size=False)
+    assert [p.names for p in asset.parts] == [("body", "Paint"), ("wheel_fl", "Tire"),
+                                             ("wheel_fl", "glass_front", "Clear")]
+    assert [len(p.faces) for p in asset.parts] == [2, 1, 1]  # the quad is a fan of two triangles
+
+
+@pytest.mark.parametrize("text, words", [
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv nan 1 1\nf 1 2 3\nf 1 2 4\n", "has a non-finite vertex (vertex 3"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\n", "line 5: face index outside 1..3"),
+    ("v 0 0 zero\n", "line 1: could not convert string to float"),
+    ("v 0 0 0\nv 1 0 0\nf 1 2\n", "line 3: a face needs at least 3 vertices"),
+])
+def test_a_broken_obj_names_the_file_and_the_line(tmp_path, text, words):
+    (tmp_path / "bad.obj").write_text(text)
+    with pytest.raises(RimrError, match="bad.obj: ") as exc:
+        load_mesh(tmp_path / "bad.obj", check_size=False)
+    assert words in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_nan_vertex_in_a_glb_is_refused_not_dropped(tmp_path):
+    box = trimesh.creation.box((4.0, 1.8, 1.4))
+    vertices = np.array(box.vertices)
+    vertices[3, 1] = np.nan
+    trimesh.Trimesh(vertices, box.faces, process=False).export(tmp_path / "nan.glb")
+    with pytest.raises(RimrError, match=r"nan.glb: part .* has a non-finite vertex \(vertex 3"):
+        load_mesh(tmp_path / "nan.glb", up="z", forward="x")
+
+
+def test_random_bytes_are_an_unreadable_file_not_an_install_problem(tmp_path):
+    rng = np.random.default_rng(0)
+    for name in ("noise.obj", "noise.stl", "noise.ply", "noise.glb"):
+        (tmp_path / name).write_bytes(rng.integers(0, 256, 3000, dtype=np.uint8).tobytes())
+        with pytest.raises(RimrError) as exc:
+            load_mesh(tmp_path / name)
+        text = str(exc.value)
+        assert text.startswith(f"{tmp_path / name}: ") and "module" not in text.lower(), text
+
+
+def _car_scene(car_type="sedan"):
+    from rimr.simulator.scene.cars import make_car
+    return make_car(car_type, seed=0)
+
+
+def test_sizes_are_checked_in_length_width_and_height_per_class():
+    from rimr.simulator.scene.meshio import SIZE_CLASSES, from_trimesh, size_class
+    ambulance = trimesh.creation.box((7.5, 2.4, 2.9))  # a real type-III ambulance
+    assert from_trimesh(ambulance, name="amb", category="ambulance").extents_m[0] == pytest.approx(7.5)
+    for category in ("sedan", "suv", "pickup"):  # too long for a car or a pickup; a long van is that long
+        with pytest.raises(RimrError, match="7.5 m long for a"):
+            from_trimesh(ambulance, name="amb", category=category)
+    assert from_trimesh(ambulance, name="amb", category="van")
+    fire = trimesh.creation.box((10.5, 2.5, 3.3))
+    assert size_class("fire-truck") == "truck" and from_trimesh(fire, name="f", category="fire-truck")
+    tall = trimesh.creation.box((4.5, 1.8, 9.5))  # the length is right, the height is not
+    with pytest.raises(RimrError, match=r"9.5 m high for a sedan \(expected 0.9-2.1 m"):
+        from_trimesh(tall, name="tall", category="sedan")
+    assert {"car", "pickup", "van", "ambulance", "truck", "bus", "lbox", "generic"} == set(SIZE_CLASSES)
+
+
+def test_the_size_hint_names_the_axes_and_unit_that_fit(tmp_path):
+    """A z-up glb in centimetres (against glTF's y-up) read with glTF's axes: the hint names both the
+    unit and the axes, not a unit that makes a car stand on its nose."""
+    scene = _car_scene()
+    for geometry in scene.geometry.values():
+        geometry.apply_scale(100.0)
+        geometry.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 0, 1]))  # length on y
+    from rimr.simulator.scene.cars import glb_bytes
+    (tmp_path / "zup.glb").write_bytes(glb_bytes(scene))
+    with pytest.raises(RimrError) as exc:
+        load_mesh(tmp_path / "zup.glb", category="sedan")
+    text = str(exc.value)
+    assert "for a sedan" in text and "scale_to_m = 0.01 (cm) and up = 'z', forward = 'y' would give 4.79 x" in text
+    asset = load_mesh(tmp_path / "zup.glb", category="sedan", scale_to_m=0.01, up="z", forward="y")
+    assert asset.extents_m[0] == pytest.approx(4.79, abs=0.01)
+    with pytest.raises(RimrError, match=r"generic object \(no category given\).*cm 4.79 m.*name its category"):
+        load_mesh(tmp_path / "zup.glb")
+
+
+def test_an_upside_down_vehicle_is_refused_by_its_wheels_or_its_roof():
+    from rimr.simulator.scene.meshio import from_trimesh
+    scene = _car_scene()
+    assert from_trimesh(scene, name="car", category="sedan", up="z", forward="x")
+    with pytest.raises(RimrError, match=r"upside down: its wheels sit at .* is up = 'z'\?"):
+        from_trimesh(scene, name="car", category="sedan", up="-z", forward="x")
+    one_piece = trimesh.util.concatenate(list(scene.dump()))  # no part names: the roof-vs-base rule
+    assert from_trimesh(one_piece, name="car", category="sedan", up="z", forward="x")
+    with pytest.raises(RimrError, match=r"looks upside down: its top is .* is up = 'z'\?"):
+        from_trimesh(one_piece, name="car", category="sedan", up="-z", forward="x")
+
+
+def test_the_sidecar_always_wins_over_the_scenario_rules(tmp_path):
+    from rimr.simulator.scene.scenarios import load_scenario, part_material
+    scene = trimesh.Scene()
+    scene.add_geometry(trimesh.creation.box((4.0, 1.8, 1.2)), node_name="Black", geom_name="Black")
+    scene.add_geometry(trimesh.creation.box((1.0, 1.6, 0.3)), node_name="Windows", geom_name="w")
+    scene.add_geometry(trimesh.creation.cylinder(0.3, 0.2), node_name="tire_fl", geom_name="t")
+    scene.export(tmp_path / "police.glb")
+    cars = load_scenario("cars")
+
+    def materials(sidecar):
+        (tmp_path / "meshes.toml").write_text('[police]\nfile = "police.glb"\ncategory = "police"\nup = "z"\n'
+                                              'forward = "x"\n' + sidecar)
+        asset = load_mesh(tmp_path / "police.glb", check_size=False)
+        return {p.name: part_material(cars, p) for p in asset.parts}
+
+    # no material in the sidecar: the rules name windows and tyres; body paint called "Black" stays metal
+    assert materials("") == {"Black": ("metal", "default"), "Windows": ("glass", "scenario cars rule 'window'"),
+                             "tire_fl": ("rubber", "scenario cars rule 'tire'")}
+    # a sidecar prefix beats the rule for that part; the others still follow the rules
+    got = materials('materials = { Windows = "concrete" }\n')
+    assert got["Windows"] == ("concrete", "sidecar materials prefix") and got["tire_fl"][0] == "rubber"
+    # a sidecar `material` names every part its prefixes do not
+    got = materials('material = "metal"\nmaterials = { tire = "rubber" }\n')
+    assert got == {"Black": ("metal", "sidecar material"), "Windows": ("metal", "sidecar material"),
+                   "tire_fl": ("rubber", "sidecar materials prefix")}
+
+
+def test_interior_parts_are_flagged_by_name_and_by_the_sidecar(tmp_path):
+    scene = trimesh.Scene()
+    scene.add_geometry(trimesh.creation.box((4.0, 1.8, 1.2)), node_name="body", geom_name="body")
+    scene.add_geometry(trimesh.creation.box((0.5, 0.5, 0.5)), node_name="interior_seats", geom_name="s")
+    scene.add_geometry(trimesh.creation.box((0.3, 1.0, 0.2)), node_name="Dash", geom_name="d")
+    scene.export(tmp_path / "car.glb")
+    (tmp_path / "meshes.toml").write_text('[car]\nfile = "car.glb"\ncategory = "car"\nup = "z"\nforward = "x"\n')
+    assert {p.name: p.interior for p in load_mesh(tmp_path / "car.glb", check_size=False).parts} == \
+        {"body": False, "interior_seats": True, "Dash": False}
+    (tmp_path / "meshes.toml").write_text('[car]\nfile = "car.glb"\ncategory = "car"\nup = "z"\nforward = "x"\n'
+                                          'interior = ["dash"]\n')
+    assert {p.name: p.interior for p in load_mesh(tmp_path / "car.glb", check_size=False).parts} == \
+        {"body": False, "interior_seats": True, "Dash": True}
+    (tmp_path / "meshes.toml").write_text('[car]\nfile = "car.glb"\ninterior = "dash"\n')
+    with pytest.raises(RimrError, match=r"\[car\] interior must be a list of part-name prefixes"):
+        load_mesh(tmp_path / "car.glb")

@@ -29,7 +29,7 @@ from ..presets import PresetKind, check_keys, deep_merge, is_file_reference, loa
 from ..geometry import yaw_pose
 from .lbox import FLAG_ROBOT_MATERIALS, make_flag_robot
 from .materials import get_material
-from .meshio import MeshAsset, Part, assign_material, from_trimesh
+from .meshio import MeshAsset, Part, from_trimesh, matching_prefix
 from ..radar.rig import Rig
 from .scene import Scene, SceneObject, make_ground, make_wall
 
@@ -44,9 +44,9 @@ class ScenarioConfig:
     ground: bool = True
     ground_material: str = "asphalt"
     ground_size_m: tuple[float, float] = (24.0, 24.0)
-    #: overrides the default material of every object part ("" = keep the mesh's own)
+    #: the material of object parts that neither the mesh's sidecar nor a part rule names ("" = metal)
     object_material: str = ""
-    #: part-name prefix -> material, applied to parts still on the mesh's default material
+    #: part-name prefix -> material, for object parts the mesh's sidecar does not name (`part_material`)
     part_materials: dict = field(default_factory=dict)
     yaw_step_deg: float = 5.0  #: orientation k has yaw k * yaw_step_deg ...
     yaw_jitter_deg: float = 5.0  #: ... plus a uniform jitter in +-yaw_jitter_deg
@@ -106,20 +106,24 @@ def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = N
         raise RimrError(f"{source}: {exc}") from None
 
 
+def part_material(config: ScenarioConfig, part: Part) -> tuple[str, str]:
+    """(material, why) of an object part in this scenario. The mesh's sidecar wins where it names
+    the part (a `materials` prefix) or the mesh (`material`); otherwise the scenario's part rules
+    (the longest matching name prefix), then its `object_material`, then the built-in default."""
+    if part.assigned == "part":
+        return part.material, "sidecar materials prefix"
+    if part.assigned == "mesh":
+        return part.material, "sidecar material"
+    prefix = matching_prefix(part.names, config.part_materials)
+    if prefix is not None:
+        return config.part_materials[prefix], f"scenario {config.name} rule {prefix!r}"
+    if config.object_material:
+        return config.object_material, f"scenario {config.name} object_material"
+    return part.material, "default"
+
+
 def _object_parts(config: ScenarioConfig, asset: MeshAsset) -> tuple[Part, ...]:
-    default = asset.meta.get("material", "metal")
-    parts = []
-    for p in asset.parts:
-        material = p.material
-        if config.object_material:
-            material = config.object_material if p.material == default else p.material
-            default_here = config.object_material
-        else:
-            default_here = default
-        if material == default_here and config.part_materials:
-            material = assign_material((p.name, *p.aliases), material, config.part_materials)
-        parts.append(Part(p.name, p.vertices, p.faces, material, p.aliases))
-    return tuple(parts)
+    return tuple(dataclasses.replace(p, material=part_material(config, p)[0]) for p in asset.parts)
 
 
 def _flag_robot(config: ScenarioConfig, rng: np.random.Generator) -> MeshAsset:
