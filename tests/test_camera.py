@@ -1,5 +1,6 @@
 """Ground truth: exact depth at pixel centres, area-uniform surface samples, oriented box,
 and pyrender as an independent check of the depth image."""
+import dataclasses
 import math
 import os
 
@@ -125,3 +126,62 @@ def test_depth_agrees_with_pyrender():
         # a rasteriser and a ray caster may only disagree on pixel centres lying exactly on an edge
         assert np.mean((gl > 0) == (ours > 0)) > 0.998
         assert np.max(np.abs(gl[both] - ours[both])) < 1e-4
+
+
+# -- ground truth is the outer surface: interior parts and enclosed surface hold no GT point ---------
+def _shell(size, open_top=False):
+    """A closed box of `size` (an outer shell), or one without its two top triangles (an opening)."""
+    part = box_part("body", size, "metal", (0.0, 0.0, size[2] / 2))
+    if not open_top:
+        return part
+    top = part.vertices[part.faces].mean(axis=1)[:, 2] > size[2] - 1e-9
+    return dataclasses.replace(part, faces=part.faces[~top])
+
+
+def _on_box(points, size, center):
+    """[K] bool: the point lies on the surface of the axis-aligned box."""
+    d = np.abs(points - np.asarray(center)) - np.asarray(size) / 2
+    return (np.abs(d).min(axis=1) < 1e-6) & np.all(d < 1e-6, axis=1)
+
+
+OUTER, INNER, INNER_AT = (4.0, 2.0, 1.5), (1.0, 1.0, 0.5), (0.0, 0.0, 0.5)
+
+
+def test_gt_points_leave_out_a_box_enclosed_by_the_body():
+    inner = box_part("seat", INNER, "metal", INNER_AT)  # an unnamed part: only the reach test finds it
+    obj = SceneObject(0, "car", (_shell(OUTER), inner), yaw_pose(0.3, (1.0, 2.0, 0.0)))
+    pts = object_points(obj, 3000, np.random.default_rng(0))
+    local = (pts - [1.0, 2.0, 0.0]) @ yaw_pose(0.3)[:3, :3]
+    assert pts.shape == (3000, 3) and np.all(_on_box(local, OUTER, (0, 0, OUTER[2] / 2)))
+    # still uniform by area over the outer shell: the top holds its share (8 of 2 * (8 + 6 + 3) m^2)
+    share = np.mean(np.abs(local[:, 2] - OUTER[2]) < 1e-6)
+    assert abs(share - 8 / 34) < 4 * math.sqrt(8 / 34 * 26 / 34 / 3000)
+    # with all candidates kept the inner box would hold 4 of 38 m^2 of the points
+    everything = sample_surface(object_mesh(obj, world=False), 3000, np.random.default_rng(0))
+    assert np.mean(_on_box(everything, INNER, INNER_AT)) > 0.08
+
+
+def test_interior_parts_are_never_gt_but_stay_in_the_radar_scene():
+    inner = box_part("box", INNER, "metal", INNER_AT)
+    seat = dataclasses.replace(box_part("interior_seats", (0.6, 0.6, 0.3), "metal", (1.2, 0.0, 0.3)), interior=True)
+    obj = SceneObject(0, "car", (_shell(OUTER, open_top=True), inner, seat))
+    pts = object_points(obj, 4000, np.random.default_rng(1))
+    # through the opening the inner box is outer surface; the interior part, just as visible, is not
+    assert np.mean(_on_box(pts, INNER, INNER_AT)) > 0.02
+    assert not np.any(_on_box(pts, (0.6, 0.6, 0.3), (1.2, 0.0, 0.3)))
+    # the depth camera above the opening sees the floor or the inner box where the seat is
+    scene = Scene((obj,))
+    pose = look_at([1.2, 0.0, 6.0], [1.2, 0.0, 0.0], up=[1.0, 0.0, 0.0])
+    depth = render_depth(scene, RIG, pose)
+    centre = depth[RIG.camera.height // 2, RIG.camera.width // 2]
+    assert centre == pytest.approx(6.0, abs=1e-4)  # the floor at z = 0, not the seat top at z = 0.45
+    # the radar sees every part
+    assert scene.soup.triangles.shape[0] == sum(len(p.faces) for p in obj.parts)
+
+
+def test_an_object_of_interior_parts_only_has_no_ground_truth():
+    seat = dataclasses.replace(box_part("interior_seats", (0.6, 0.6, 0.3), "metal"), interior=True)
+    obj = SceneObject(0, "seat", (seat,))
+    from rimr.simulator.errors import RimrError
+    with pytest.raises(RimrError, match="every part is an interior part"):
+        object_points(obj, 10, np.random.default_rng(0))
