@@ -44,6 +44,10 @@ from .sim_assets import assets as assets_group  # noqa: E402
 
 cli.add_command(assets_group)
 
+from .sim_meshes import meshes_command  # noqa: E402
+
+cli.add_command(meshes_command)
+
 
 def main(argv: list[str] | None = None) -> None:
     run_cli(cli, "rimr-sim", argv)

@@ -251,6 +251,7 @@ def test_the_sidecar_always_wins_over_the_scenario_rules(tmp_path):
     scene.add_geometry(trimesh.creation.box((4.0, 1.8, 1.2)), node_name="Black", geom_name="Black")
     scene.add_geometry(trimesh.creation.box((1.0, 1.6, 0.3)), node_name="Windows", geom_name="w")
     scene.add_geometry(trimesh.creation.cylinder(0.3, 0.2), node_name="tire_fl", geom_name="t")
+    scene.add_geometry(trimesh.creation.cylinder(0.3, 0.2), node_name="Cop_FrontRightWheel_1", geom_name="w")
     scene.export(tmp_path / "police.glb")
     cars = load_scenario("cars")
 
@@ -261,15 +262,18 @@ def test_the_sidecar_always_wins_over_the_scenario_rules(tmp_path):
         return {p.name: part_material(cars, p) for p in asset.parts}
 
     # no material in the sidecar: the rules name windows and tyres; body paint called "Black" stays metal
+    # (rules match a word of a name: "Cop_FrontRightWheel_1" has the word "wheel")
     assert materials("") == {"Black": ("metal", "default"), "Windows": ("glass", "scenario cars rule 'window'"),
-                             "tire_fl": ("rubber", "scenario cars rule 'tire'")}
+                             "tire_fl": ("rubber", "scenario cars rule 'tire'"),
+                             "Cop_FrontRightWheel_1": ("rubber", "scenario cars rule 'wheel'")}
     # a sidecar prefix beats the rule for that part; the others still follow the rules
     got = materials('materials = { Windows = "concrete" }\n')
     assert got["Windows"] == ("concrete", "sidecar materials prefix") and got["tire_fl"][0] == "rubber"
     # a sidecar `material` names every part its prefixes do not
     got = materials('material = "metal"\nmaterials = { tire = "rubber" }\n')
     assert got == {"Black": ("metal", "sidecar material"), "Windows": ("metal", "sidecar material"),
-                   "tire_fl": ("rubber", "sidecar materials prefix")}
+                   "tire_fl": ("rubber", "sidecar materials prefix"),
+                   "Cop_FrontRightWheel_1": ("metal", "sidecar material")}
 
 
 def test_interior_parts_are_flagged_by_name_and_by_the_sidecar(tmp_path):

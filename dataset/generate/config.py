@@ -175,22 +175,9 @@ def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None
     or an unknown material stops the run before anything is written.
     """
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
-    files: list[Path] = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            found = meshio.list_meshes(p)
-            if not found:
-                raise RimrError(f"{p}: no mesh files in the folder")
-            files += found
-        elif p.is_file():
-            files.append(p)
-        else:
-            raise RimrError(f"{p}: mesh file or folder not found")
     entries: list[MeshEntry] = []
     seen: set[str] = set()
-    for f in files:
-        if not f.is_file():
-            raise RimrError(f"{f}: mesh file not found (listed in {f.parent / meshio.SIDECAR_NAME})")
+    for f in meshio.mesh_files(paths):
         table, side = meshio.sidecar_entry(f)
         hints = {k: v for k, v in side.items() if k != "file"}
         hints.update(overrides)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,7 +110,8 @@ class Part:
         return (self.name, *self.aliases)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "aliases", tuple(str(a) for a in self.aliases if a))
+        object.__setattr__(self, "aliases", tuple(dict.fromkeys(str(a) for a in self.aliases
+                                                                 if a and str(a) != self.name)))
         if self.assigned not in ("", "mesh", "part"):
             raise ValueError(f"part {self.name!r}: assigned must be '', 'mesh' or 'part', got {self.assigned!r}")
         v = np.ascontiguousarray(self.vertices, np.float64)
@@ -201,6 +203,26 @@ def list_meshes(folder: str | Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
 
 
+def mesh_files(paths) -> list[Path]:
+    """Mesh files of files and folders (a folder: the meshes its sidecar lists, else every mesh
+    file in it), in order; a missing path or an empty folder is a RimrError."""
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = list_meshes(p)
+            if not found:
+                raise RimrError(f"{p}: no mesh files in the folder")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise RimrError(f"{p}: mesh file or folder not found")
+    for f in files:
+        if not f.is_file():
+            raise RimrError(f"{f}: mesh file not found (listed in {f.parent / SIDECAR_NAME})")
+    return files
+
+
 # -- axes --------------------------------------------------------------------------------------
 def _axis(value: str, what: str, source: str) -> np.ndarray:
     v = str(value).strip().lower()
@@ -227,6 +249,23 @@ def matching_prefix(names: tuple[str, ...], prefixes) -> str | None:
         p = str(prefix).lower()
         if (best is None or len(p) > len(best)) and any(n.lower().startswith(p) for n in names if n):
             best = str(prefix)
+    return best
+
+
+def name_words(name: str) -> list[str]:
+    """The words of a part name, lower case: split at non-letters and at camel-case humps
+    ("NormalCar1_FrontRightWheel_1" -> normal, car, 1, front, right, wheel, 1)."""
+    return [w.lower() for w in re.findall(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|\d+", str(name))]
+
+
+def matching_word(names: tuple[str, ...], words) -> str | None:
+    """The longest of `words` that starts a word of any of `names` (`name_words`), or None."""
+    best = None
+    found = {w for n in names if n for w in name_words(n)}
+    for word in words:
+        k = str(word).lower()
+        if (best is None or len(k) > len(best)) and any(f.startswith(k) for f in found):
+            best = str(word)
     return best
 
 

@@ -29,7 +29,7 @@ from ..presets import PresetKind, check_keys, deep_merge, is_file_reference, loa
 from ..geometry import yaw_pose
 from .lbox import FLAG_ROBOT_MATERIALS, make_flag_robot
 from .materials import get_material
-from .meshio import MeshAsset, Part, from_trimesh, matching_prefix
+from .meshio import MeshAsset, Part, from_trimesh, matching_word
 from ..radar.rig import Rig
 from .scene import Scene, SceneObject, make_ground, make_wall
 
@@ -46,7 +46,7 @@ class ScenarioConfig:
     ground_size_m: tuple[float, float] = (24.0, 24.0)
     #: the material of object parts that neither the mesh's sidecar nor a part rule names ("" = metal)
     object_material: str = ""
-    #: part-name prefix -> material, for object parts the mesh's sidecar does not name (`part_material`)
+    #: word of a part name -> material, for object parts the mesh's sidecar does not name (`part_material`)
     part_materials: dict = field(default_factory=dict)
     yaw_step_deg: float = 5.0  #: orientation k has yaw k * yaw_step_deg ...
     yaw_jitter_deg: float = 5.0  #: ... plus a uniform jitter in +-yaw_jitter_deg
@@ -109,12 +109,13 @@ def load_scenario(name_or_path: str | Path, overrides: dict[str, Any] | None = N
 def part_material(config: ScenarioConfig, part: Part) -> tuple[str, str]:
     """(material, why) of an object part in this scenario. The mesh's sidecar wins where it names
     the part (a `materials` prefix) or the mesh (`material`); otherwise the scenario's part rules
-    (the longest matching name prefix), then its `object_material`, then the built-in default."""
+    (the longest rule that starts a word of any of the part's names, `meshio.matching_word`), then
+    its `object_material`, then the built-in default."""
     if part.assigned == "part":
         return part.material, "sidecar materials prefix"
     if part.assigned == "mesh":
         return part.material, "sidecar material"
-    prefix = matching_prefix(part.names, config.part_materials)
+    prefix = matching_word(part.names, config.part_materials)
     if prefix is not None:
         return config.part_materials[prefix], f"scenario {config.name} rule {prefix!r}"
     if config.object_material:
