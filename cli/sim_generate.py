@@ -139,12 +139,15 @@ def merge_command(parts, out) -> None:
 
 @click.command("inspect")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--quick", is_flag=True, help="Skip the sha256 of every shard.")
+@click.option("--quick", is_flag=True, help="Skip the sha256 of every shard and the scan of every value.")
 def inspect_command(dataset, quick) -> None:
     """Summarise and validate a dataset; exits non-zero on a missing or corrupt shard."""
     from rimr.dataset.preview import describe
 
-    click.echo(describe(dataset, verify="quick" if quick else "checksum"))
+    text, problem = describe(dataset, verify="quick" if quick else "checksum")
+    click.echo(text)
+    if problem is not None:
+        raise RimrError(problem)
 
 
 @click.command("preview")

@@ -15,7 +15,7 @@ from rimr.simulator.files import atomic_file
 
 from . import processing
 from .backproject import depth_to_points
-from .shards import open_dataset, read_manifest
+from .shards import check_values, open_dataset, read_manifest
 
 
 def _size(n: float) -> str:
@@ -26,12 +26,17 @@ def _size(n: float) -> str:
     return f"{n:.1f} GB"
 
 
-def describe(root: str | Path, verify: str = "checksum") -> str:
-    """A multi-line summary of a dataset folder after validating it (RimrError on a missing or
-    corrupt shard, a checksum or schema mismatch, or an incomplete dataset)."""
+def describe(root: str | Path, verify: str = "checksum") -> tuple[str, str | None]:
+    """(a multi-line summary of a dataset folder, the problem that makes it unusable or None).
+
+    A missing or corrupt shard, a checksum or schema mismatch, a shard whose arrays contradict the
+    contract, its rig or its siblings, and (verify="checksum") a non-finite value are a RimrError;
+    an incomplete dataset is summarised, with the problem saying what is missing."""
     root = Path(root)
     manifest = read_manifest(root)
     ds = open_dataset(root, verify=verify, allow_partial=True)
+    if verify == "checksum":
+        check_values(ds)
     lines = []
     split = Counter(ds.split)
     n_bytes = sum(p.stat().st_size for p in ds.shard_files)
@@ -68,12 +73,15 @@ def describe(root: str | Path, verify: str = "checksum") -> str:
     expected = manifest.get("expected_shards")
     done = {e.get("index") for e in manifest["shards"]}
     missing = sorted(set(expected or []) - done)
-    check = "sha256 of every shard" if verify == "checksum" else "shards open, schema only"
-    lines.append(f"checks: manifest ok, schema {manifest['schema_version']}, {check} ok")
+    check = ("sha256 of every shard, every value finite" if verify == "checksum"
+             else "shards open, schema and layout only")
+    lines.append(f"checks: manifest ok, schema {manifest['schema_version']}, arrays fit the contract and the rig, "
+                 f"{check} ok")
+    ds.close()
     if missing:
-        raise RimrError(f"{root}: dataset incomplete, {len(missing)} of {len(expected)} planned shards not "
-                        "finished (rerun the generate command to resume)\n" + "\n".join(lines))
-    return "\n".join(lines)
+        return "\n".join(lines), (f"{root}: dataset incomplete, {len(missing)} of {len(expected)} planned shards "
+                                  "not finished (rerun the generate command to resume)")
+    return "\n".join(lines), None
 
 
 def _scene_summary(scene: dict) -> str:

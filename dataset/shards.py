@@ -46,6 +46,7 @@ CONTRACT: dict[str, tuple[str, int]] = {
     "radar/tx": ("float32", 2),
     "radar/rx": ("float32", 2),
     "radar/cube": ("float16", 5),
+    "radar/cube_peak": ("float32", 2),
     "camera/depth": ("float32", 4),
     "camera/intrinsics": ("float32", 2),
     "pose/sensor_to_world": ("float32", 4),
@@ -59,7 +60,7 @@ CONTRACT: dict[str, tuple[str, int]] = {
 _STATIC_LEAVES = ("antennas", "tx", "rx")
 _STATIC_KEYS = ("camera/intrinsics",)
 #: keys with a view axis right after the sample axis
-_VIEW_KEYS = ("if", "cube", "depth", "sensor_to_world")
+_VIEW_KEYS = ("if", "cube", "cube_peak", "depth", "sensor_to_world")
 
 
 def _contract_key(key: str) -> str:
@@ -372,6 +373,8 @@ class ShardDataset:
         return self._read(0, key, ())
 
     def _read(self, shard: int, key: str, sel: tuple) -> np.ndarray:
+        """The array `key[sel]` of one shard; a float or complex value must be finite (NaN in a
+        depth image would read as "no surface", in IF samples as a silent empty cube)."""
         f = self._file(shard)
         if key not in f:
             raise RimrError(f"{self.shard_files[shard]}: no array {key!r}")
@@ -379,7 +382,12 @@ class ShardDataset:
             ds = f[key]
             value = ds[sel] if sel else ds[()]
         except OSError as exc:
-            raise RimrError(f"{self.shard_files[shard]}: cannot read {key} ({exc})") from None
+            where = f" of sample {self._starts[shard] + sel[0]}" if sel else ""
+            raise RimrError(f"{self.shard_files[shard]}: cannot read {key}{where} "
+                            f"({(str(exc).splitlines() or [''])[0]})") from None
+        if ds.dtype.kind in "fc" and not np.all(np.isfinite(value)):
+            where = f"sample {self._starts[shard] + sel[0]}" if sel else "the shard"
+            raise RimrError(f"{self.shard_files[shard]}: {key} of {where} holds non-finite values (NaN or inf)")
         if ds.dtype.kind == "O" or h5py.check_string_dtype(ds.dtype) is not None:
             value = np.vectorize(lambda b: b.decode() if isinstance(b, bytes) else b, otypes=[object])(value) \
                 if isinstance(value, np.ndarray) else (value.decode() if isinstance(value, bytes) else value)
@@ -413,6 +421,12 @@ class ShardDataset:
 
 def check_shard(path: Path, expected_sha256: str | None, verify: str) -> dict[str, Any]:
     """Open one shard, check its schema and (verify="checksum") its sha256; returns its root attrs."""
+    return read_shard_header(path, expected_sha256, verify)[0]
+
+
+def read_shard_header(path: Path, expected_sha256: str | None, verify: str
+                      ) -> tuple[dict[str, Any], dict[str, tuple[str, tuple[int, ...]]]]:
+    """`check_shard`, and the shard's layout: {key: (dtype kind and size, shape)} of its arrays."""
     if not path.is_file():
         raise RimrError(f"{path}: shard listed in the manifest is missing")
     if verify == "checksum" and expected_sha256 is not None:
@@ -420,9 +434,13 @@ def check_shard(path: Path, expected_sha256: str | None, verify: str) -> dict[st
         if actual != expected_sha256:
             raise RimrError(f"{path}: sha256 {actual[:12]}... does not match the manifest "
                             f"({expected_sha256[:12]}...): the shard is corrupt or was replaced")
+    layout: dict[str, tuple[str, tuple[int, ...]]] = {}
     try:
         with h5py.File(path, "r") as f:
             attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+            f.visititems(lambda name, obj: layout.__setitem__(
+                name, ("str" if h5py.check_string_dtype(obj.dtype) is not None else obj.dtype.str, obj.shape))
+                if isinstance(obj, h5py.Dataset) else None)
     except OSError as exc:
         raise RimrError(f"{path}: not a readable HDF5 shard ({exc})") from None
     version = attrs.get("schema_version")
@@ -430,7 +448,88 @@ def check_shard(path: Path, expected_sha256: str | None, verify: str) -> dict[st
         raise RimrError(f"{path}: {_version_message(None if version is None else int(version))}")
     if "rig" not in attrs:
         raise RimrError(f"{path}: shard has no 'rig' attribute")
-    return attrs
+    return attrs, layout
+
+
+#: what a generated dataset's shards hold besides the optional radar/cube and radar_sar/* arrays
+GENERATED_KEYS = ("radar/if", "radar/antennas", "radar/tx", "radar/rx", "camera/depth", "camera/intrinsics",
+                  "pose/sensor_to_world", "object/points", "object/to_world", "object/box", "object/mesh",
+                  "object/category", "sample/seed")
+
+
+def expected_keys(manifest: dict[str, Any]) -> tuple[str, ...]:
+    """The arrays every shard of this dataset must hold: for a generated one (its manifest holds the
+    generate config) the contract's keys, with radar/cube and the radar_sar group where the config
+    asked for them; else none beyond what the readers require."""
+    config = manifest.get("config")
+    if not isinstance(config, dict) or "stage1_prediction" in manifest:
+        return ()
+    keys = list(GENERATED_KEYS)
+    if config.get("cache_cubes"):
+        keys += ["radar/cube", "radar/cube_peak"]
+    if config.get("sar_rig"):
+        keys += ["radar_sar/if", "radar_sar/antennas", "radar_sar/tx", "radar_sar/rx"]
+    return tuple(keys)
+
+
+def _dims(rig) -> dict[str, dict[int, tuple[int, str]]]:
+    """Axis sizes the rig fixes, per contract key: {key: {axis: (size, what)}} (negative axes count
+    from the end)."""
+    a, n = rig.num_antennas, rig.chirp.num_samples
+    h, w = rig.camera.height, rig.camera.width
+    antennas = {-2: (a, f"virtual antennas of rig {rig.name!r}"), -1: (3, "coordinates")}
+    return {"radar/if": {-2: antennas[-2], -1: (n, f"ADC samples of rig {rig.name!r}")},
+            "radar/antennas": antennas, "radar/tx": antennas, "radar/rx": antennas,
+            "camera/depth": {-2: (h, f"camera rows of rig {rig.name!r}"), -1: (w, f"camera columns of rig {rig.name!r}")},
+            "camera/intrinsics": {0: (3, "rows"), 1: (3, "columns")},
+            "pose/sensor_to_world": {-2: (4, "rows"), -1: (4, "columns")},
+            "object/points": {-1: (3, "coordinates")}, "object/to_world": {-2: (4, "rows"), -1: (4, "columns")},
+            "object/box": {-1: (7, "box values")}}
+
+
+def check_layout(path: Path, layout: dict[str, tuple[str, tuple[int, ...]]], num_samples: int,
+                 required: Mapping[str, str], rig) -> None:
+    """Refuse a shard that lacks a required array (`required`: key -> who needs it), whose arrays'
+    sample counts differ from the manifest's, whose contract arrays have the wrong dtype or rank, or
+    whose sizes contradict its rig (antennas, ADC samples, camera size)."""
+    for key, who in required.items():
+        if key not in layout:
+            raise RimrError(f"{path}: no array {key!r}, which {who}")
+    dims = _dims(rig) if rig is not None else {}
+    for key, (dtype, shape) in sorted(layout.items()):
+        spec = CONTRACT.get(_contract_key(key))
+        if spec is not None:
+            want, rank = spec
+            kind_ok = dtype == "str" if want == "str" else np.dtype(dtype) == np.dtype(want)
+            if not kind_ok or len(shape) != rank:
+                raise RimrError(f"{path}: {key} is {dtype} with shape {list(shape)}, the contract says {want} "
+                                f"with {rank} axes")
+        if not is_static(key) and shape[:1] != (num_samples,):
+            raise RimrError(f"{path}: {key} has {shape[0] if shape else 0} samples, the manifest lists "
+                            f"{num_samples}")
+        if key.startswith("radar_"):
+            continue  # the full-scale reference has its own rig (attr rig_sar)
+        for axis, (size, what) in dims.get(key, {}).items():
+            if len(shape) >= abs(axis) + (0 if axis < 0 else 1) and shape[axis] != size:
+                raise RimrError(f"{path}: {key} has shape {list(shape)}: {shape[axis]} where the rig has {size} "
+                                f"{what}")
+
+
+def check_values(ds: ShardDataset) -> None:
+    """Read every float and complex array of every shard, one sample at a time, and refuse the first
+    non-finite value, naming the shard, the array and the sample (`ShardDataset._read` does the
+    same for what a loader reads)."""
+    for shard, path in enumerate(ds.shard_files):
+        f = ds._file(shard)
+        keys: list[str] = []
+        f.visititems(lambda name, obj: keys.append(name) if isinstance(obj, h5py.Dataset) and obj.dtype.kind in "fc"
+                     else None)
+        for key in sorted(keys):
+            if is_static(key):
+                ds._read(shard, key, ())
+                continue
+            for local in range(f[key].shape[0]):
+                ds._read(shard, key, (local,))
 
 
 def _version_message(version) -> str:
@@ -441,13 +540,16 @@ def _version_message(version) -> str:
     return f"schema_version {version if version is not None else 'missing'}, this reader reads {SCHEMA_VERSION}"
 
 
-def open_dataset(root: str | Path, verify: str = "checksum", allow_partial: bool = False) -> ShardDataset:
+def open_dataset(root: str | Path, verify: str = "checksum", allow_partial: bool = False,
+                 require: Sequence[str] = (), reader: str = "the reader") -> ShardDataset:
     """Open a dataset folder after checking it against its manifest.
 
-    verify: "checksum" (sha256 of every shard, the default), "quick" (every shard exists, opens and
-    has the right schema), or "none". A dataset whose manifest lists fewer shards than planned
-    (an interrupted or partial run) is refused unless `allow_partial`. Problems raise RimrError
-    naming the file. All HDF5 handles opened here are closed before returning.
+    verify: "checksum" (sha256 of every shard, the default), "quick" (every shard exists, opens, has
+    the right schema and a layout that fits the contract and its rig), or "none". Every shard must
+    hold the arrays in `require` (what `reader`, e.g. "Stage 1", needs) and, for a generated dataset, every array
+    its config made (`expected_keys`), and all shards the same arrays. A dataset whose manifest lists
+    fewer shards than planned (an interrupted or partial run) is refused unless `allow_partial`.
+    Problems raise RimrError naming the file. All HDF5 handles opened here are closed before returning.
     """
     if verify not in ("checksum", "quick", "none"):
         raise ValueError(f"verify must be 'checksum', 'quick' or 'none', got {verify!r}")
@@ -462,19 +564,30 @@ def open_dataset(root: str | Path, verify: str = "checksum", allow_partial: bool
         if missing:
             raise RimrError(f"{root}: dataset incomplete, {len(missing)} of {len(expected)} planned shards "
                             f"not finished (rerun the same generate command to resume)")
+    required = {key: "every shard of a generated dataset holds" for key in expected_keys(manifest)}
+    required.update({key: f"{reader} needs" for key in require})
     attrs: dict[str, Any] | None = None
+    first_keys: set[str] | None = None
+    rig = None
     for entry in manifest["shards"]:
         path = root / entry["file"]
         if verify == "none":
             if not path.is_file():
                 raise RimrError(f"{path}: shard listed in the manifest is missing")
             continue
-        shard_attrs = check_shard(path, entry["sha256"], verify)
+        shard_attrs, layout = read_shard_header(path, entry["sha256"], verify)
         if attrs is None:
-            attrs = shard_attrs
+            attrs, first_keys = shard_attrs, set(layout)
+            from rimr.simulator.radar.rig import Rig
+            rig = Rig.from_json(attrs["rig"], source=f"{path} attrs rig")
         elif shard_attrs.get("rig") != attrs.get("rig"):
             raise RimrError(f"{path}: rig differs from {manifest['shards'][0]['file']}; "
                             "shards of different configurations were mixed")
+        elif set(layout) != first_keys:
+            odd = sorted(set(layout) ^ first_keys)
+            raise RimrError(f"{path}: holds other arrays than {manifest['shards'][0]['file']} "
+                            f"({', '.join(odd[:4])} in one of them only)")
+        check_layout(path, layout, int(entry["num_samples"]), required, rig)
     if attrs is None:
         attrs = check_shard(root / manifest["shards"][0]["file"], None, "quick")
     return ShardDataset(root, manifest, attrs)

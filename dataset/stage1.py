@@ -20,6 +20,8 @@ from .shards import open_dataset
 
 CUBE_SOURCES = ("auto", "if", "cache")
 CUBE_FRAMES = ("polar", "cartesian")
+#: the arrays a Stage-1 item is made of
+REQUIRED = ("radar/if", "camera/depth", "camera/intrinsics", "pose/sensor_to_world", "object/box")
 
 
 def normalize_cube(cube):
@@ -49,11 +51,7 @@ class Stage1Dataset(Dataset):
             raise RimrError(f"stage1: cube_source must be one of {', '.join(CUBE_SOURCES)}, got {cube_source!r}")
         if frame not in CUBE_FRAMES:
             raise RimrError(f"stage1: frame must be one of {', '.join(CUBE_FRAMES)}, got {frame!r}")
-        self.data = open_dataset(root, verify=verify)
-        for key in ("radar/if", "camera/depth"):
-            if not self.data.has(key):
-                raise RimrError(f"{self.data.shard_files[0]}: no {key!r}; Stage 1 needs radar IF samples "
-                                "and depth images")
+        self.data = open_dataset(root, verify=verify, require=REQUIRED, reader="Stage 1")
         has_cache = self.data.has("radar/cube")
         if cube_source == "cache" and not has_cache:
             raise RimrError(f"{self.data.root}: no cached cubes (radar/cube); generate with --cache-cubes "
@@ -73,7 +71,8 @@ class Stage1Dataset(Dataset):
         from . import processing
 
         if self.use_cache:
-            cube = self.data.read(i, ["radar/cube"], view=view)["radar/cube"].astype(np.float32)
+            cached = self.data.read(i, ["radar/cube", "radar/cube_peak"], view=view)
+            cube = cached["radar/cube"].astype(np.float32) * np.float32(cached["radar/cube_peak"])
         else:
             sig = self.data.read(i, ["radar/if"], view=view)["radar/if"]
             cube = np.asarray(processing.radar_cube(sig, self.rig), np.float32)

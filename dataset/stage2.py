@@ -25,6 +25,8 @@ from .shards import open_dataset
 #: farthest-point sampling runs on a seeded random subset of at most this many times n points,
 #: which keeps it O(n^2) per item instead of O(n K) for K back-projected pixels
 FPS_POOL_FACTOR = 8
+#: the arrays a Stage-2 item is made of
+REQUIRED = ("camera/depth", "camera/intrinsics", "pose/sensor_to_world", "object/points", "object/box")
 
 
 def item_rng(seed: int, index: int, epoch: int = 0) -> np.random.Generator:
@@ -134,11 +136,7 @@ class Stage2Dataset(Dataset):
             raise RimrError(f"stage2: sampling must be 'fps' or 'random', got {sampling!r}")
         if not isinstance(n_points, int) or n_points < 1:
             raise RimrError(f"stage2: n_points must be a positive integer, got {n_points!r}")
-        self.data = open_dataset(root, verify=verify)
-        for key in ("camera/depth", "camera/intrinsics", "pose/sensor_to_world", "object/points", "object/box"):
-            if not self.data.has(key):
-                raise RimrError(f"{self.data.shard_files[0]}: no {key!r}; Stage 2 needs depth views, poses "
-                                "and the object group")
+        self.data = open_dataset(root, verify=verify, require=REQUIRED, reader="Stage 2")
         self.indices = self.data.indices(split)
         self.intrinsics = np.asarray(self.data.static("camera/intrinsics"), np.float64)
         self.n_points, self.sampling, self.seed, self.center = n_points, sampling, seed, center

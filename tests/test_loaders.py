@@ -139,7 +139,7 @@ def test_stage2_reads_a_prediction_folder(data, tmp_path):
     full = Stage2Dataset(data, split="test", n_points=128, sampling="random")
     depth0 = src.read(int(pred.indices[0]), ["camera/depth"])["camera/depth"][0]
     assert pred[0]["num_coarse"] == int((depth0 > 0).sum()) < full[0]["num_coarse"]
-    with pytest.raises(RimrError, match="Stage 1 needs radar IF"):
+    with pytest.raises(RimrError, match="no array 'radar/if', which Stage 1 needs"):
         Stage1Dataset(out)
 
 

@@ -149,3 +149,66 @@ def test_schema_and_completeness_checks(tmp_path):
         open_dataset(tmp_path)
     with pytest.raises(RimrError, match="dataset folder not found"):
         open_dataset(tmp_path / "nowhere")
+
+
+def _rewrite(path, **changes):
+    """Edit one shard in place with h5py as a user could (None removes an array); returns its sha256."""
+    from rimr.simulator.files import sha256_file
+    with h5py.File(path, "r+") as f:
+        for key, value in changes.items():
+            key = key.replace("__", "/")
+            del f[key]
+            if value is not None:
+                f.create_dataset(key, data=value)
+    return sha256_file(path)
+
+
+def _refresh_manifest(root, entries, **digests):
+    fixed = [dict(e, sha256=digests.get(e["file"], e["sha256"])) for e in entries]
+    write_manifest(root, fixed, config_hash="abc", split=["train"] * 4 + ["test"] * 2)
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"radar__if": None}, "shard-00001.h5: holds other arrays than shard-00000.h5 (radar/if in one of them only)"),
+    ({"radar__if": np.zeros((3, 2, 24, 256), np.complex64), "radar__antennas": np.zeros((24, 3), np.float32),
+      "radar__tx": np.zeros((24, 3), np.float32), "radar__rx": np.zeros((24, 3), np.float32)},
+     "shard-00001.h5: radar/antennas has shape [24, 3]: 24 where the rig has 48 virtual antennas"),
+    ({"camera__depth": np.zeros((3, 2, 24, 30), np.float32)},
+     "shard-00001.h5: camera/depth has shape [3, 2, 24, 30]: 30 where the rig has 32 camera columns"),
+    ({"object__box": np.zeros((2, 7), np.float32)}, "object/box has 2 samples, the manifest lists 3"),
+    ({"camera__depth": np.zeros((3, 24, 32), np.float32)}, "camera/depth is <f4 with shape [3, 24, 32], the contract "
+                                                          "says float32 with 4 axes"),
+])
+def test_a_shard_that_contradicts_its_siblings_the_contract_or_its_rig_is_refused(tmp_path, change, words):
+    entries = _dataset(tmp_path)
+    digest = _rewrite(tmp_path / "shard-00001.h5", **change)
+    _refresh_manifest(tmp_path, entries, **{"shard-00001.h5": digest})  # a checksum that matches the damage
+    with pytest.raises(RimrError) as exc:
+        open_dataset(tmp_path, verify="quick")
+    assert words in str(exc.value)
+
+
+def test_arrays_a_reader_needs_are_required_in_every_shard(tmp_path):
+    entries = _dataset(tmp_path)
+    for name in ("shard-00000.h5", "shard-00001.h5"):
+        entries = [dict(e, sha256=_rewrite(tmp_path / name, object__points=None)) if e["file"] == name else e
+                   for e in entries]
+    _refresh_manifest(tmp_path, entries)
+    assert len(open_dataset(tmp_path)) == 6  # the same arrays everywhere: a dataset without GT points
+    with pytest.raises(RimrError, match="shard-00000.h5: no array 'object/points', which Stage 2 needs"):
+        open_dataset(tmp_path, require=["object/points"], reader="Stage 2")
+
+
+def test_non_finite_values_are_refused_on_read_naming_shard_key_and_sample(tmp_path):
+    entries = _dataset(tmp_path)
+    depth = _arrays(seed=1)[0]["camera/depth"]
+    depth[1, 0, 10, 10] = np.nan
+    _refresh_manifest(tmp_path, entries, **{"shard-00001.h5": _rewrite(tmp_path / "shard-00001.h5",
+                                                                       camera__depth=depth)})
+    ds = open_dataset(tmp_path)  # the checksum matches: only reading finds it
+    assert np.isfinite(ds.read(3, ["camera/depth"])["camera/depth"]).all()
+    with pytest.raises(RimrError, match=r"shard-00001.h5: camera/depth of sample 4 holds non-finite values"):
+        ds.read(4, ["camera/depth"], view=0)
+    from rimr.dataset.shards import check_values
+    with pytest.raises(RimrError, match=r"shard-00001.h5: camera/depth of sample 4 holds non-finite values"):
+        check_values(ds)

@@ -89,13 +89,17 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
         depth_caster = camera.depth_caster(scene, config.backend)
         noise_rng = np.random.default_rng(s_noise)
         noise_sar_rng = np.random.default_rng(s_noise_sar)
-        sig, depth, cubes, sig_sar = [], [], [], []
+        sig, depth, cubes, peaks, sig_sar = [], [], [], [], []
         for pose in poses:
             paths = trace_paths(scene, rig, pose, settings, backend=caster)
             x = add_thermal_noise(synthesize_if(paths, rig), rig, noise_rng)  # A N complex64
             sig.append(x)
             if config.cache_cubes:
-                cubes.append(processing.radar_cube(x, rig).astype(np.float16))
+                # stored relative to the view's peak: raw magnitudes (sqrt(W)) of weak scenes lie below
+                # float16's normal range, where its steps are a large share of the peak
+                cube = processing.radar_cube(x, rig)
+                peaks.append(np.float32(cube.max()))
+                cubes.append((cube / max(float(peaks[-1]), float(np.finfo(np.float32).tiny))).astype(np.float16))
             if sar_rig is not None:
                 sig_sar.append(add_thermal_noise(synthesize_if(paths, sar_rig), sar_rig, noise_sar_rng))
             depth.append(camera.render_depth(scene, rig, pose, backend=depth_caster))
@@ -115,6 +119,7 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
         })
         if cubes:
             out["radar/cube"] = np.stack(cubes)
+            out["radar/cube_peak"] = np.array(peaks, np.float32)
         if sig_sar:
             out["radar_sar/if"] = np.stack(sig_sar).astype(np.complex64)
         return out
