@@ -14,7 +14,10 @@ from .common import NON_NEGATIVE_INT, POSITIVE_INT, finite_float, raise_if_inter
 
 
 class _Progress:
-    """tqdm on stderr with rate and ETA; plain lines when stderr is not a terminal."""
+    """tqdm on stderr with rate and ETA; plain lines when stderr is not a terminal.
+
+    The rate counts from the first finished sample, so the workers' start-up (imports, scene
+    set-up) does not enter the ETA; the first line says how long the start took."""
 
     def __init__(self, total: int, desc: str):
         from tqdm import tqdm
@@ -23,14 +26,21 @@ class _Progress:
                         mininterval=1.0, disable=None if sys.stderr.isatty() else True)
         self.plain = not sys.stderr.isatty()
         self.total, self.done, self.t0, self.last = total, 0, time.monotonic(), 0.0
+        self.first: float | None = None  #: when the first sample finished
 
     def __call__(self, n: int) -> None:
         raise_if_interrupted()
         self.bar.update(n)
         self.done += n
         now = time.monotonic()
+        if self.first is None:
+            self.first, self.last = now, now
+            if self.plain:
+                click.echo(f"rimr-sim: {self.done}/{self.total} samples, first after {now - self.t0:.1f} s "
+                           "(start-up included)", err=True)
+            return
         if self.plain and (now - self.last > 10.0 or self.done == self.total):
-            rate = self.done / max(now - self.t0, 1e-9)
+            rate = (self.done - 1) / max(now - self.first, 1e-9)  # samples since the first one
             eta = (self.total - self.done) / rate if rate > 0 else float("inf")
             click.echo(f"rimr-sim: {self.done}/{self.total} samples, {rate:.2f} samples/s, "
                        f"ETA {eta:.0f} s", err=True)
@@ -97,6 +107,12 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
                           mesh_overrides={"category": category, "scale_to_m": scale_to_m, "up": up,
                                           "forward": forward}, backend=backend)
     plan = plan_run(config, out, num_shards=num_shards, shard_index=shard_index)
+    labels = set(config.split_labels())
+    for split in ("train", "test"):
+        if split not in labels:
+            click.echo(f"rimr-sim: warning: the {split} split is empty ({config.orientations} orientations, "
+                       f"{len(config.test_orientations)} of them test): training and evaluation need both; use "
+                       "more --orientations or another --test-fraction", err=True)
     n_views = config.rig.views.count
     click.echo(f"rimr-sim: {len(config.meshes)} meshes x {config.orientations} orientations x {n_views} views "
                f"= {config.num_samples} samples in {config.num_shards} shards (config {config.config_hash[:12]})",

@@ -2,6 +2,9 @@
 
 Reading: a malformed or non-UTF-8 file is one `RimrError` line naming the file.
 
+Locking: `exclusive_lock(path)` holds a run's lock file (one generate part, one training run
+folder) and removes it when the run ends; the OS drops the lock of a killed process.
+
 Writing: `atomic_file(path)` yields a temporary path beside `path` (`<name>.<pid>.tmp`, same folder,
 so the rename cannot cross file systems); when the block ends normally the temporary replaces `path`
 in one rename, and when it raises (Ctrl-C included) the temporary is removed. `atomic_folder(path)`
@@ -12,6 +15,7 @@ knows the names (generate does).
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -105,3 +109,32 @@ def sha256_file(path: str | Path) -> str:
     """Hex sha256 of a file's bytes."""
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+@contextlib.contextmanager
+def exclusive_lock(path: str | Path, busy: str) -> Iterator[None]:
+    """Hold an exclusive lock on the file `path` (created) while the block runs; another process
+    holding it is a RimrError with the message `busy`. The file is removed when the block ends; a
+    killed holder leaves it, and the OS has dropped its lock, so the next run takes it over."""
+    path = Path(path)
+    while True:
+        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise RimrError(busy) from None
+        try:  # a holder that finished removes the file; then lock the file that is there now
+            current = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:
+            break
+        os.close(fd)
+    try:
+        yield
+    finally:
+        try:
+            path.unlink(missing_ok=True)  # while still holding the lock: no one can hold this file
+        finally:
+            os.close(fd)

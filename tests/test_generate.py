@@ -428,3 +428,126 @@ def test_shards_record_the_library_versions_their_bytes_depend_on(reference):
     assert {"scipy", "trimesh", "finufft", "numba", "llvmlite", "python"} <= set(libs) and "torch" not in libs
     manifest = json.loads((reference / "manifest.json").read_text())
     assert manifest["generator"]["libraries"] == libs and gen["revision"] == "test"
+
+
+def test_samples_do_not_depend_on_shard_size_split_or_cached_cubes(assets, reference, tmp_path, capsys):
+    out = tmp_path / "regrouped"
+    args = gen_args(assets, out, "--cache-cubes")
+    args[args.index("--shard-size") + 1], args[args.index("--test-fraction") + 1] = 3, 0.0
+    code, _, err = run_cli(args, capsys)
+    assert code == 0, err
+    assert "warning: the test split is empty (6 orientations, 0 of them test)" in err
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "shard-00000.h5", "shard-00001.h5"]  # no lock
+    ref, new = open_dataset(reference), open_dataset(out)
+    assert len(ref.shard_files) == 3 and len(new.shard_files) == 2
+    assert new.manifest["config_hash"] != ref.manifest["config_hash"]  # another dataset ...
+    keys = [k for k in ref.keys() if not k.startswith("radar/cube")]
+    for i in range(6):  # ... of the same samples
+        a, b = ref.read(i, keys), new.read(i, keys)
+        for key in keys:
+            assert np.array_equal(a[key], b[key]), (i, key)
+    assert list(new.split) == ["train"] * 6 and sorted(ref.split) == ["test"] * 3 + ["train"] * 3
+
+
+def test_an_output_folder_that_is_not_a_dataset_is_refused(assets, tmp_path, capsys):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("my files")
+    code, _, err = run_cli(gen_args(assets, mine), capsys)
+    assert code == 2 and err.count("\n") == 1
+    assert f"{mine}: not empty and not a rimr dataset (no manifest.json; holds notes.txt)" in err
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    (tmp_path / "file").write_text("x")
+    code, _, err = run_cli(gen_args(assets, tmp_path / "file" / "data"), capsys)
+    assert code == 2 and f"{tmp_path / 'file' / 'data'}: {tmp_path / 'file'} is a file, not a folder" in err
+    # what a killed run leaves (its lock, a temporary) is not the user's: the folder is resumed
+    debris = tmp_path / "debris"
+    debris.mkdir()
+    (debris / ".lock-0-of-1").write_text("")
+    (debris / "manifest.json.12345.tmp").write_text("{")
+    code, _, err = run_cli(gen_args(assets, debris, orientations=1), capsys)
+    assert code == 0, err
+    assert sorted(p.name for p in debris.iterdir()) == ["manifest.json", "shard-00000.h5"]
+
+
+def test_a_run_that_fails_before_its_first_shard_leaves_nothing(assets, tmp_path):
+    from rimr.dataset.generate import build_config, plan_run, run_plan
+    from rimr.simulator.errors import RimrError
+
+    def broken(config):
+        def fn(g):
+            raise RimrError(f"sample {g}: broken on purpose")
+        return fn
+
+    config = build_config([assets], orientations=2, rig=assets / "rig.toml", scenario="free-space",
+                          quality="draft", shard_size=2, test_fraction=0.5)
+    with pytest.raises(RimrError, match="broken on purpose"):
+        run_plan(plan_run(config, tmp_path / "new"), factory=broken)
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RimrError, match="broken on purpose"):
+        run_plan(plan_run(config, tmp_path / "empty"), factory=broken)
+    assert (tmp_path / "empty").is_dir() and not list((tmp_path / "empty").iterdir())
+
+
+def test_the_rate_and_eta_count_from_the_first_finished_sample(monkeypatch, capsys):
+    from rimr.cli import sim_generate
+
+    clock = iter([0.0, 30.0, 45.0, 60.0])  # start; first sample after 30 s of start-up; then one per 15 s
+    monkeypatch.setattr(sim_generate.time, "monotonic", lambda: next(clock))
+    bar = sim_generate._Progress(3, "generate")
+    for _ in range(3):
+        bar(1)
+    bar.close()
+    err = capsys.readouterr().err
+    assert "1/3 samples, first after 30.0 s (start-up included)" in err
+    assert "3/3 samples, 0.07 samples/s, ETA 0 s" in err  # 2 samples in 30 s after the first
+
+
+def _children(pid):
+    """Pids of the living (not zombie) processes whose parent is `pid`."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid):
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process parents from /proc (Linux)")
+def test_workers_die_with_a_killed_parent(assets, tmp_path):
+    """kill -9 of rimr-sim generate alone (what an out-of-memory kill does): its two workers and the
+    multiprocessing resource tracker must go too, not compute on and block on a pipe."""
+    for attempt in range(3):
+        out = tmp_path / f"orphans{attempt}"
+        args = gen_args(assets, out, orientations=60)
+        args[args.index("--workers") + 1] = 2
+        proc = subprocess.Popen([sys.executable, "-c", "from rimr.cli.sim import main; main()", *map(str, args)],
+                                env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        deadline, children = time.monotonic() + 120, []
+        while proc.poll() is None and time.monotonic() < deadline:  # both workers started and working
+            children = _children(proc.pid)
+            if len(children) >= 2 and list(out.glob("shard-*.h5")):
+                break
+            time.sleep(0.05)
+        if proc.poll() is None:
+            break
+    assert proc.poll() is None and len(children) >= 2, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 20
+    while any(_alive(c) for c in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [c for c in children if _alive(c)], "processes outlived their killed parent"

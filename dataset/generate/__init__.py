@@ -7,9 +7,11 @@
 Modules: `config` (GenerateConfig: everything the bytes depend on, its hash, sample seeds), `plan`
 (which shards a part makes, resume), `run` (writing shards and the manifest), `workers` (the process
 pool), `sample` (one sample: scene, per-view trace, IF, depth, ground truth), `merge` (joining the
-parts of a split run). Every sample's seed is a hash of (config hash, global index), and every random
-draw inside a sample comes from that seed, so the bytes of a shard depend on the configuration only:
-not on the worker count, the shard split, or what ran before (docs/contract.md).
+parts of a split run). Every sample's seed is a hash of (sample hash, global index), the sample hash
+being the config hash without what only groups, labels or adds to samples (shard size, split, cached
+cubes, SAR reference), and every random draw inside a sample comes from that seed. So a sample
+depends on what changes it only: not on the worker count, the shard split, the shard size or what
+ran before (docs/contract.md).
 """
 from .config import GenerateConfig, build_config
 from .merge import merge_datasets

@@ -3,7 +3,8 @@
 `build_config` resolves and checks every user input of `rimr-sim generate` (mesh files and their
 sidecars, rig and scenario presets or files, quality, split) before anything is written. The
 `GenerateConfig` it returns is everything the dataset bytes depend on; its `config_hash` names the
-dataset (resume refuses a folder with another hash) and seeds every sample (`sample_seed`).
+dataset (resume refuses a folder with another hash), and its `sample_hash` (the same without the
+settings that only group, label or add to samples) seeds every sample (`sample_seed`).
 """
 from __future__ import annotations
 
@@ -31,6 +32,10 @@ QUALITIES = ("draft", "default", "high")
 DEFAULT_BACKEND = "embree"
 #: split presets: name -> (train orientations, test orientations) per mesh
 SPLIT_PRESETS = {"paper": (300, 200)}
+#: config entries that do not change a sample: how samples are grouped into shards, which split
+#: they are labelled, and the derived arrays added beside them (cached cubes from the IF samples;
+#: the SAR reference draws its noise from its own stream)
+SAMPLE_NEUTRAL = ("shard_size", "test_orientations", "cache_cubes", "sar_rig")
 #: orientations per mesh when neither --orientations nor --split is given: a small first dataset
 #: (8 cars x 4 orientations x 4 views) that finishes in a few minutes on 2 cores
 DEFAULT_ORIENTATIONS = 4
@@ -105,9 +110,16 @@ class GenerateConfig:
 
     @property
     def config_hash(self) -> str:
-        """sha256 of the canonical JSON of `to_dict()` (mesh contents included, paths not)."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(blob.encode()).hexdigest()
+        """sha256 of the canonical JSON of `to_dict()` (mesh contents included, paths not): the
+        dataset's name; a folder holds one config hash."""
+        return _hash(self.to_dict())
+
+    @property
+    def sample_hash(self) -> str:
+        """What the samples' seeds derive from: the config hash without the settings that only group,
+        label or add to samples (SAMPLE_NEUTRAL). So --shard-size, the split, --cache-cubes and
+        --sar-reference leave every pose, IF sample, depth image and GT point as it is."""
+        return _hash({k: v for k, v in self.to_dict().items() if k not in SAMPLE_NEUTRAL})
 
     @property
     def rig(self) -> Rig:
@@ -137,9 +149,14 @@ class GenerateConfig:
         return ["test" if self.sample(g)[1] in test else "train" for g in range(self.num_samples)]
 
 
-def sample_seed(config_hash: str, g: int) -> int:
-    """The seed of global sample g: a function of the configuration and g only (63 bits)."""
-    digest = hashlib.sha256(f"{config_hash}:{g}".encode()).digest()
+def _hash(data: dict[str, Any]) -> str:
+    blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def sample_seed(sample_hash: str, g: int) -> int:
+    """The seed of global sample g: a function of `GenerateConfig.sample_hash` and g only (63 bits)."""
+    digest = hashlib.sha256(f"{sample_hash}:{g}".encode()).digest()
     return int.from_bytes(digest[:8], "little") & (2 ** 63 - 1)
 
 

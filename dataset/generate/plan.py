@@ -5,13 +5,16 @@ orientation `g // M` of mesh `g % M` (every shard mixes the models). Shard j hol
 [j * shard_size, (j + 1) * shard_size). A run with `num_shards=K, shard_index=I` makes the shards
 j with j % K == I and writes `manifest.part-I-of-K.json`; `merge.merge_datasets` joins the parts.
 
-Resume: a folder whose manifest has another config hash is refused; finished shards are kept when
-their sha256 matches the manifest, and a shard file that is complete but not listed yet (a crash
-between its rename and the manifest update) is adopted when its own config hash matches.
+Output: a file, a folder below a file, or a non-empty folder without a manifest (the user's own
+files) is refused. Resume: a folder whose manifest has another config hash is refused; finished
+shards are kept when their sha256 matches the manifest, and a shard file that is complete but not
+listed yet (a crash between its rename and the manifest update) is adopted when its own config hash
+matches.
 """
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +35,31 @@ def manifest_name(num_shards: int, shard_index: int) -> str:
 
 def shard_file(j: int) -> str:
     return f"shard-{j:05d}.h5"
+
+
+def lock_name(num_shards: int, shard_index: int) -> str:
+    return f".lock-{shard_index}-of-{num_shards}"
+
+
+#: what a generate run itself leaves in a folder besides shards and manifests: a killed run's lock
+#: and temporaries (`files.atomic_file`)
+_OWN_LEFTOVERS = re.compile(r"(\.lock-\d+-of-\d+|(shard-\d{5}\.h5|manifest(\.part-\d+-of-\d+)?\.json)\.\d+\.tmp)")
+
+
+def check_output_folder(out: Path) -> None:
+    """Refuse an --out that cannot become a dataset: a file, a folder below a file, or a non-empty
+    folder with no manifest (the user's files, not a dataset to resume)."""
+    for parent in [out, *out.parents]:
+        if parent.exists():
+            if not parent.is_dir():
+                raise RimrError(f"{out}: {'is' if parent == out else f'{parent} is'} a file, not a folder")
+            break
+    if not out.is_dir() or any(out.glob("manifest*.json")):
+        return
+    foreign = sorted(p.name for p in out.iterdir() if not _OWN_LEFTOVERS.fullmatch(p.name))
+    if foreign:
+        raise RimrError(f"{out}: not empty and not a rimr dataset (no manifest.json; holds "
+                        f"{', '.join(foreign[:3])}{' ...' if len(foreign) > 3 else ''}); choose an empty or new --out")
 
 
 @dataclass
@@ -92,8 +120,7 @@ def plan_run(config: GenerateConfig, out: str | Path, *, num_shards: int = 1, sh
         raise RimrError(f"generate: --num-shards must be a positive integer, got {num_shards!r}")
     if not isinstance(shard_index, int) or not 0 <= shard_index < num_shards:
         raise RimrError(f"generate: --shard-index must be in 0..{num_shards - 1}, got {shard_index!r}")
-    if out.exists() and not out.is_dir():
-        raise RimrError(f"{out}: output exists and is not a folder")
+    check_output_folder(out)
     chash = config.config_hash
     shards = [j for j in range(config.num_shards) if j % num_shards == shard_index]
     done: dict[int, dict] = {}

@@ -2,24 +2,23 @@
 
 The manifest is rewritten (atomically) after every shard, so an interrupted run loses at most the
 shards in flight, and rerunning the same command skips the finished ones. One lock file per part
-refuses a second run on the same part of a folder.
+refuses a second run on the same part of a folder; it goes when the run ends. A run that fails
+before its first shard leaves the folder as it found it (a folder it made is removed).
 """
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import logging
-import os
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from rimr.simulator.errors import RimrError
+from rimr.simulator.files import exclusive_lock
 
 from ..shards import is_static, write_shard
 from .config import GenerateConfig
-from .plan import Plan, generator_info, manifest_name, shard_file, write_plan_manifest
+from .plan import Plan, generator_info, lock_name, manifest_name, shard_file, write_plan_manifest
 from .sample import make_sample_fn
 from .workers import SampleFn, sample_results
 
@@ -54,24 +53,27 @@ def run_plan(plan: Plan, *, workers: int = 1, factory: Callable[[GenerateConfig]
     factory = factory or make_sample_fn
     if not isinstance(workers, int) or workers < 1:
         raise RimrError(f"generate: --workers must be a positive integer, got {workers!r}")
+    created = not plan.out.exists()
     plan.out.mkdir(parents=True, exist_ok=True)
-    with _part_lock(plan):
-        return _run_locked(plan, workers, factory, progress)
-
-
-@contextlib.contextmanager
-def _part_lock(plan: Plan) -> Iterator[None]:
-    """Refuse a second run on the same part of the same folder; the OS drops the lock if we die."""
-    path = plan.out / f".lock-{plan.shard_index}-of-{plan.num_shards}"
-    fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+    undone = False
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise RimrError(f"{plan.out}: another generate run is writing this part of the dataset") from None
-        yield
+        with _part_lock(plan):
+            try:
+                return _run_locked(plan, workers, factory, progress)
+            except BaseException:
+                if not plan.done:  # nothing to resume from: this part's manifest goes
+                    (plan.out / manifest_name(plan.num_shards, plan.shard_index)).unlink(missing_ok=True)
+                    undone = True
+                raise
     finally:
-        os.close(fd)
+        if undone and created and not any(plan.out.iterdir()):
+            plan.out.rmdir()
+
+
+def _part_lock(plan: Plan):
+    """Refuse a second run on the same part of the same folder (the lock file goes with the run)."""
+    return exclusive_lock(plan.out / lock_name(plan.num_shards, plan.shard_index),
+                          f"{plan.out}: another generate run is writing this part of the dataset")
 
 
 def _run_locked(plan: Plan, workers: int, factory: Callable[[GenerateConfig], SampleFn],

@@ -52,7 +52,7 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
     scenario = ScenarioConfig(**config.scenario)
     settings = TraceSettings(**config.trace)
     poses = rig.views.poses()  # V 4 4
-    chash = config.config_hash
+    seed_key = config.sample_hash
     assets: dict[int, meshio.MeshAsset] = {}
     backend = get_backend(config.backend)
     static = {
@@ -78,7 +78,7 @@ def make_sample_fn(config: GenerateConfig) -> Callable[[int], dict[str, Any]]:
 
     def simulate(g: int) -> dict[str, Any]:
         m, o = config.sample(g)
-        seed = sample_seed(chash, g)
+        seed = sample_seed(seed_key, g)
         seq = np.random.SeedSequence(seed)
         s_scene, _, s_noise, s_gt, s_noise_sar = seq.spawn(5)
         obj_asset = asset(m)

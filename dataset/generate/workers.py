@@ -2,12 +2,23 @@
 
 A worker builds the per-sample function once (`factory(config)`, e.g. `sample.make_sample_fn`) and
 then simulates the samples it is handed; results come back in the order they were asked for.
+
+Workers die with the parent: on Linux the kernel kills a worker whose parent dies (prctl
+PR_SET_PDEATHSIG); everywhere a thread in each worker ends it once its parent is gone. So a
+kill -9 of `rimr-sim generate` (what an out-of-memory kill does) leaves no worker computing or
+blocked on a pipe, and the multiprocessing resource tracker, whose pipe they held, exits too.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import itertools
 import multiprocessing as mp
 import os
+import signal
+import sys
+import threading
+import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -21,7 +32,32 @@ SampleFn = Callable[[int], dict]
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(config: GenerateConfig, factory: Callable[[GenerateConfig], SampleFn]) -> None:
+#: how often a worker looks whether its parent is still there [s]
+PARENT_POLL_S = 0.5
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """End this process when `parent_pid`, its parent, dies (see the module docstring)."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # the watcher below still ends us
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+    threading.Thread(target=watch, name="rimr-parent-watch", daemon=True).start()
+
+
+def _worker_init(config: GenerateConfig, factory: Callable[[GenerateConfig], SampleFn], parent_pid: int) -> None:
+    die_with_parent(parent_pid)
     _WORKER["fn"] = factory(config)
 
 
@@ -47,7 +83,7 @@ def sample_results(config: GenerateConfig, samples: list[int], workers: int,
     saved = os.environ.get("OMP_NUM_THREADS")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                               initargs=(config, factory))
+                               initargs=(config, factory, os.getpid()))
     window: deque = deque()
     todo = iter(samples)
     try:
