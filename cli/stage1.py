@@ -42,7 +42,7 @@ _TASK_OPTIONS = [
 
 def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None, options: dict):
     """The Stage-1 items of `data`, and the checkpoint, task and G checked against the data's rig."""
-    ds = inference.stage.open_data(data, split, None, False)
+    ds = inference.stage.open_data(data, split, None, False, verify=inference.verify)
     if len(ds) == 0:
         raise RimrError(f"{data}: no Stage-1 items in split {split or 'all'!r}")
     ckpt, task, G = inference.load(checkpoint, ds.rig, foreground_min_m=options["min_depth_m"],

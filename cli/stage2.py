@@ -60,11 +60,12 @@ def _sizes(text: str, option: str) -> tuple[float, ...]:
     return vals
 
 
-def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None):
+def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None, verify: str | None = None):
     """The checkpoint, task and G, and the Stage-2 items of `data` opened with the checkpoint's config
-    (clouds are world-frame points: no rig field enters the model, so none is checked)."""
+    (clouds are world-frame points: no rig field enters the model, so none is checked); `verify`
+    overrides the inference's (a folder verified once need not be again)."""
     ckpt, task, G = inference.load(checkpoint)
-    ds = inference.stage.open_data(data, split, task.config, False)
+    ds = inference.stage.open_data(data, split, task.config, False, verify=verify or inference.verify)
     if len(ds) == 0:
         raise RimrError(f"{data}: no samples in split {split or 'all'!r}")
     return ckpt, task, G, ds
@@ -99,8 +100,8 @@ def evaluate_clouds(inference: Inference, checkpoints: list[Path], data: Path, s
     sampling would favour outliers), so methods with different output sizes are compared at the same
     density."""
     results, coarse_scores, order, centers = {}, None, [], set()
-    for ckpt_path in checkpoints:
-        ckpt, task, G, ds = _model(inference, ckpt_path, data, split)
+    for k, ckpt_path in enumerate(checkpoints):
+        ckpt, task, G, ds = _model(inference, ckpt_path, data, split, None if k == 0 else "quick")
         centers.add(task.cfg.center)
         name = task.cfg.variant
         if name in results:

@@ -6,13 +6,22 @@ the bodies of predict and evaluate. Everything else is here, once:
 - the output policy: a train --out that holds a run is refused unless --resume (continue from its
   checkpoint, with the configuration stored there) or --overwrite (start afresh); predict and evaluate
   refuse a non-empty --out unless --overwrite, and write their folder whole or not at all;
+- a training holds a lock on its run folder (`RUN/.lock`, gone when it ends): a second training
+  into the same folder is refused. A fresh run that fails before its first checkpoint leaves
+  nothing behind (a folder it made goes too); one with a checkpoint stays resumable;
+- the data is verified against its manifest's sha256 once per command (train, predict, evaluate),
+  unless --no-verify;
+- without --config, training takes the `paper` preset where a GPU is and `cpu` where none is, and
+  says so;
 - checkpoints are read through the stage registry (models/stages.py): the stage and the data's rig
-  are checked before any weight is used.
+  are checked before any weight is used or any file is written.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -27,13 +36,17 @@ from rimr.models.device import DEVICES, choose_device
 from rimr.models.stages import Stage, config_from_dict, get_stage, load_checkpoint, load_config
 from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
-from rimr.simulator.files import atomic_folder
+from rimr.simulator.files import atomic_folder, exclusive_lock
 
 from .common import POSITIVE_INT, raise_if_interrupted
 
 #: what a run folder holds (the trainer writes these); any of them means the folder holds a run
 RUN_FILES = ("checkpoint.pt", "log.csv", "config.json", "tb", "images")
 CHECKPOINT = "checkpoint.pt"
+#: the lock a training holds on its run folder
+LOCK = ".lock"
+#: data verification of --no-verify and of the default
+VERIFY = {True: "quick", False: "checksum"}
 
 
 def hms(seconds: float) -> str:
@@ -91,6 +104,7 @@ class Inference:
     stage: Stage
     device: Any  #: torch.device
     batch_size: int
+    verify: str = "checksum"  #: how the data folder is checked (`shards.open_dataset`)
 
     def load(self, checkpoint: Path, rig=None, **task_overrides) -> tuple[dict, Any, Any]:
         """(checkpoint dict, task, G) of a checkpoint of this stage, checked against the data's rig."""
@@ -136,31 +150,82 @@ def _with(options: list, command: Callable) -> Callable:
     return command
 
 
+def default_config(name: str | None) -> str:
+    """--config, or without one the preset that fits the machine: `paper` (meant for a GPU) where
+    CUDA is, `cpu` where it is not; the choice is said."""
+    if name is not None:
+        return name
+    import torch
+    if torch.cuda.is_available():
+        click.echo("rimr: no --config: using the paper preset (a GPU is here; --config cpu for the small one)",
+                   err=True)
+        return "paper"
+    click.echo("rimr: no --config and no GPU: using the cpu preset (--config paper for the paper's sizes, "
+               "meant for a GPU)", err=True)
+    return "cpu"
+
+
+def _holds_lock() -> bool:
+    """Whether this process takes the run folder's lock: the only one, or torchrun's rank 0."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
 def train_command(spec: StageCommands) -> click.Command:
     stage = get_stage(spec.stage)
 
-    def run(data, out, config_name, overrides, resume, overwrite, max_steps, split, **options) -> None:
+    def run(data, out, config_name, overrides, resume, overwrite, max_steps, split, no_verify, **options) -> None:
+        for parent in [out, *out.parents]:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise RimrError(f"{out}: {'is' if parent == out else f'{parent} is'} a file, not a run folder")
+                break
+        created = not out.exists()
+        out.mkdir(parents=True, exist_ok=True)
+        lock = exclusive_lock(out / LOCK, f"{out}: another rimr train is running in this run folder") \
+            if _holds_lock() else contextlib.nullcontext()
+        fresh = False
+        try:
+            with lock:
+                fresh = run_mode(out, resume, overwrite) == "fresh"
+                try:
+                    train(data, out, fresh, config_name, overrides, max_steps, split, no_verify, options)
+                except BaseException:
+                    if fresh and not (out / CHECKPOINT).exists() and _holds_lock():  # nothing to resume
+                        for name in RUN_FILES:
+                            path = out / name
+                            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+                    raise
+        finally:
+            if created and out.is_dir() and not any(out.iterdir()):
+                out.rmdir()
 
-        mode = run_mode(out, resume, overwrite)
+    def train(data, out, fresh, config_name, overrides, max_steps, split, no_verify, options) -> None:
         extra, data_kwargs, what = spec.train_setup(options)
-        if mode == "resume":
+        ckpt = None
+        if not fresh:
             ckpt = load_checkpoint(out / CHECKPOINT, stage=stage.name)
             config = config_from_dict(ckpt["config"], str(out / CHECKPOINT))
             spec.check_resumed(config, options, out)
             if overrides:
                 config = config.replace(dict(parse_override(o) for o in overrides))
         else:
-            config = load_config(config_name, list(overrides) + extra, stage=stage.name)
+            config = load_config(default_config(config_name), list(overrides) + extra, stage=stage.name)
         split = None if split in (None, "all") else split
-        ds = stage.open_data(data, split, config, True, **data_kwargs)
+        ds = stage.open_data(data, split, config, True, verify=VERIFY[no_verify], **data_kwargs)
         if len(ds) == 0:
             raise RimrError(f"{data}: no {stage.name} items in split {split or 'all'!r}")
-        info = {"data": str(data), "split": split or "all", **stage.data_info(ds)}
         rig = ds.data.rig
+        if ckpt is not None:  # the checkpoint's rig against the data's, before anything runs
+            load_checkpoint(out / CHECKPOINT, stage=stage.name, rig=rig)
+        info = {"data": str(data), "split": split or "all", **stage.data_info(ds)}
         trainer = Trainer(config, ds, out, functools.partial(stage.make_task, rig=rig), data_info=info,
                           rig_json=ds.data.attrs.get("rig"), on_log=progress)
-        if mode == "resume":
+        if not fresh:
             trainer.resume()
+            end = trainer.total_steps if max_steps is None else min(max_steps, trainer.total_steps)
+            if trainer.step >= end:
+                click.echo(f"rimr: {out} is at step {trainer.step} already (of {end}): nothing to do", err=True)
+                return
         click.echo(f"rimr: training {stage.name} ({config.source}){what} on {len(ds)} items, "
                    f"{trainer.steps_per_epoch} steps/epoch, {trainer.total_steps} steps in all, device "
                    f"{trainer.device}", err=True)
@@ -172,14 +237,15 @@ def train_command(spec: StageCommands) -> click.Command:
     options = [
         click.option("--data", required=True, type=click.Path(path_type=Path), help="Dataset folder."),
         click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder."),
-        click.option("--config", "config_name", default="paper", show_default=True,
-                     help="Preset (paper, cpu) or a TOML file."),
+        click.option("--config", "config_name", default=None,
+                     help="Preset (paper, cpu) or a TOML file [default: paper with a GPU, cpu without]."),
         click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
                      help="Override a config value, e.g. --set optim.epochs=50 (repeatable)."),
         click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt with the configuration stored there."),
         click.option("--overwrite", is_flag=True, help="Remove the run in RUN and start afresh."),
         click.option("--max-steps", type=POSITIVE_INT, default=None, help="Stop after this many steps in total."),
         click.option("--split", default="train", show_default=True, help="Split to train on (train, test, all)."),
+        click.option("--no-verify", is_flag=True, help="Skip the sha256 check of the data's shards (done once per run)."),
     ]
     doc = f"Train {stage.name}: {stage.title}."
     return click.command(stage.name, help=doc)(_with(options + spec.train_options, run))
@@ -198,16 +264,17 @@ def _inference_options(batch_size: int) -> list:
         click.option("--batch-size", type=POSITIVE_INT, default=batch_size, show_default=True),
         click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True),
         click.option("--overwrite", is_flag=True, help="Replace a non-empty --out."),
+        click.option("--no-verify", is_flag=True, help="Skip the sha256 check of the data's shards."),
     ]
 
 
 def predict_command(spec: StageCommands) -> click.Command:
     stage = get_stage(spec.stage)
 
-    def run(checkpoint, data, out, split, batch_size, device, overwrite, **options) -> None:
+    def run(checkpoint, data, out, split, batch_size, device, overwrite, no_verify, **options) -> None:
         _check_inputs([checkpoint])
         with output_folder(out, overwrite) as folder:
-            inference = Inference(stage, choose_device(device), batch_size)
+            inference = Inference(stage, choose_device(device), batch_size, VERIFY[no_verify])
             spec.predict(inference, checkpoint, data, None if split == "all" else split, folder, options)
         click.echo(f"rimr: wrote {out}")
 
@@ -223,10 +290,11 @@ def predict_command(spec: StageCommands) -> click.Command:
 def evaluate_command(spec: StageCommands) -> click.Command:
     stage = get_stage(spec.stage)
 
-    def run(checkpoints, data, out, split, batch_size, device, overwrite, more_checkpoints=(), **options) -> None:
+    def run(checkpoints, data, out, split, batch_size, device, overwrite, no_verify, more_checkpoints=(),
+            **options) -> None:
         paths = list(checkpoints) + list(more_checkpoints)
         _check_inputs(paths)
-        inference = Inference(stage, choose_device(device), batch_size)
+        inference = Inference(stage, choose_device(device), batch_size, VERIFY[no_verify])
         split = None if split == "all" else split
         if out is None:
             spec.evaluate(inference, paths, data, split, None, options)

@@ -165,12 +165,13 @@ class Stage1Task(GanTask):
         return (np.concatenate(out, 0) * 255).round().astype(np.uint8)
 
 
-def open_data(root: str | Path, split: str | None, config: Config | None, training: bool) -> Stage1Dataset:
+def open_data(root: str | Path, split: str | None, config: Config | None, training: bool,
+              verify: str = "quick") -> Stage1Dataset:
     """The Stage-1 items of a dataset: IF samples for cubes made on the training device
     (task.cube_maker = "device", training only), else cubes made by the loader (inference needs no
-    config)."""
+    config). `verify`: how the folder is checked (`shards.open_dataset`)."""
     device_cubes = training and config is not None and config.task.cube_maker == "device"
-    return Stage1Dataset(root, split=split, return_if=device_cubes)
+    return Stage1Dataset(root, split=split, return_if=device_cubes, verify=verify)
 
 
 def data_info(ds: Stage1Dataset) -> dict[str, Any]:

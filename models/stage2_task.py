@@ -99,15 +99,16 @@ class Stage2Task(GanTask):
 
 
 def open_data(root: str | Path, split: str | None, config: Config, training: bool,
-              sampling: str = "fps") -> Stage2Dataset:
+              verify: str = "quick", sampling: str = "fps") -> Stage2Dataset:
     """The Stage-2 items of a dataset or Stage-1 prediction folder. Training draws the GT subset and
-    the augmentation from train.seed; inference uses every GT point, seed 0 and no augmentation."""
+    the augmentation from train.seed; inference uses every GT point, seed 0 and no augmentation.
+    `verify`: how the folder is checked (`shards.open_dataset`)."""
     t = config.task
     if training:
         return Stage2Dataset(root, split=split, n_points=t.n_points, sampling=sampling, seed=config.train.seed,
-                             gt_points=t.gt_points or None, center=t.center, augment=t.augment)
+                             gt_points=t.gt_points or None, center=t.center, augment=t.augment, verify=verify)
     return Stage2Dataset(root, split=split, n_points=t.n_points, sampling="fps", seed=0, gt_points=None,
-                         center=t.center)
+                         center=t.center, verify=verify)
 
 
 def data_info(ds: Stage2Dataset) -> dict[str, Any]:

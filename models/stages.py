@@ -38,7 +38,8 @@ class Stage:
     config_class: type  #: the dataclass of the `[task]` table
     #: the task factory: (config, data_info, rig=None, losses=True) -> GanTask
     make_task: Callable[..., GanTask]
-    #: the items of a dataset folder: (root, split, config, training, **stage options) -> Dataset
+    #: the items of a dataset folder: (root, split, config, training, verify="quick", **stage options)
+    #: -> Dataset; verify as `shards.open_dataset` takes it
     open_data: Callable[..., Dataset]
     #: what a checkpoint records about its training data (sizes the task needs among it)
     data_info: Callable[[Dataset], dict[str, Any]]

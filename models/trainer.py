@@ -11,6 +11,8 @@ Run folder (rank 0 writes): `config.json`, `log.csv`, `tb/` (TensorBoard, when i
 `--resume` continues identically: the data order is a pure function of (seed, epoch)
 (`DistributedSampler`), a resumed epoch skips the batches already seen, the learning rate is a pure
 function of the epoch, and log rows written after the checkpoint are dropped before they are redone.
+TensorBoard keeps one run with one event file: on resume the events up to the checkpoint's step
+are copied into the new file and the old files are removed, so steps redone are not shown twice.
 
 Several GPUs: launch with `torchrun --nproc_per_node K rimr train ...`; the trainer reads the torchrun
 environment, wraps the networks in DDP, splits the data with DistributedSampler (each rank a batch of
@@ -168,6 +170,7 @@ class Trainer:
         self._csv_fields: list[str] | None = None
         self._tb = None
         self._tb_missing = False
+        self._resumed_at: int | None = None  #: the checkpoint step a resume started from
 
     # ------------------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
@@ -206,6 +209,7 @@ class Trainer:
         if self.rig_json is not None and ckpt.get("rig") not in (None, self.rig_json):
             raise RimrError(f"{path}: was trained on data with another rig than this run's data")
         self.load_state_dict(ckpt, str(path))
+        self._resumed_at = self.step
         self._trim_log()
         log.info("resumed from %s at step %d", path, self.step)
 
@@ -341,13 +345,36 @@ class Trainer:
                 log.info("tensorboard is not installed (pip install 'rimr[train]'): no %s", self.run_dir / "tb")
                 self._tb_missing = True
             else:
-                self._tb = SummaryWriter(str(self.run_dir / "tb"))
+                self._tb = self._tensorboard(SummaryWriter)
         if self._tb is not None:
             for k, v in record.items():
                 if k not in ("step", "epoch"):
                     self._tb.add_scalar(k, v, record["step"])
         if self.on_log is not None:
             self.on_log(record)
+
+    def _tensorboard(self, writer_class):
+        """The run's SummaryWriter. After a resume, the events of the earlier files up to the resumed
+        step go into the new file first (one event per tag and step, the latest written), and the
+        earlier files are removed: one run, one file, no step twice. A kill during the copy leaves
+        old and new files; the next resume merges them the same way."""
+        folder = self.run_dir / "tb"
+        old = sorted(folder.glob("events.out.tfevents.*")) if self._resumed_at is not None else []
+        writer = writer_class(str(folder))
+        if old:
+            from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+            kept: dict[tuple, Any] = {}
+            for path in old:
+                for event in EventFileLoader(str(path)).Load():
+                    if event.HasField("summary") and event.step <= self._resumed_at:
+                        kept[(event.step, tuple(v.tag for v in event.summary.value))] = event
+            for key in sorted(kept, key=lambda k: (k[0], k[1])):
+                writer.file_writer.add_event(kept[key])
+            writer.flush()
+            for path in old:
+                path.unlink(missing_ok=True)
+        return writer
 
     def _snapshot(self) -> None:
         image = self.task.snapshot()

@@ -3,6 +3,7 @@ checkpoints (stage, rig, no pickled objects), one-line errors for bad options.""
 import csv
 import os
 
+import numpy as np
 import pytest
 import torch
 
@@ -57,6 +58,20 @@ def log_steps(run):
     return [int(r["step"]) for r in csv.DictReader((run / "log.csv").open())]
 
 
+def tb_scalars(path, tag):
+    """[(step, value)] of one scalar tag in a TensorBoard event file, in file order."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    out = []
+    for event in EventFileLoader(str(path)).Load():
+        for value in event.summary.value if event.HasField("summary") else ():
+            if value.tag == tag:
+                number = value.simple_value if value.HasField("simple_value") else \
+                    float(np.frombuffer(value.tensor.tensor_content, np.float32)[0]) if value.tensor.tensor_content \
+                    else float(value.tensor.float_val[0])
+                out.append((event.step, number))
+    return out
+
+
 @pytest.mark.parametrize("stage", ["stage1", "stage2"])
 def test_an_existing_run_is_refused_without_resume_or_overwrite(stage, runs, stage1_data, stage2_data, tmp_path,
                                                                 capsys):
@@ -70,12 +85,30 @@ def test_an_existing_run_is_refused_without_resume_or_overwrite(stage, runs, sta
     assert f"{run}: holds a run (checkpoint.pt, log.csv, config.json" in line and "--resume" in line
     assert (run / "checkpoint.pt").read_bytes() == before and log_steps(run) == [1, 2]  # untouched
     assert "not both" in error_line(*rimr(train + ["--resume", "--overwrite"], capsys)[::2])
-    # --resume continues; a row logged after the checkpoint (a killed run) is dropped and redone
+    # --resume continues; a row and a TensorBoard event logged after the checkpoint (a killed run)
+    # are dropped and redone, and TensorBoard keeps one event file
     with (run / "log.csv").open("a") as f:
         f.write("3" + ",0" * (len(next(csv.reader((run / "log.csv").open()))) - 1) + "\n")
+    from torch.utils.tensorboard import SummaryWriter
+    late = SummaryWriter(str(run / "tb"))
+    late.add_scalar("G_total", 999.0, 3)
+    late.close()
+    assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 2
     code, out, err = rimr(train + ["--resume", "--max-steps", 4], capsys)
     assert code == 0 and "done at step 4" in out, err
     assert log_steps(run) == [1, 2, 3, 4] and load_checkpoint(run / "checkpoint.pt")["step"] == 4
+    files = list((run / "tb").glob("events.out.tfevents.*"))
+    assert len(files) == 1
+    totals = tb_scalars(files[0], "G_total")
+    assert [step for step, _ in totals] == [1, 2, 3, 4] and 999.0 not in [v for _, v in totals]
+    assert dict(totals)[3] == pytest.approx(next(float(r["G_total"]) for r in csv.DictReader((run / "log.csv").open())
+                                                 if r["step"] == "3"), rel=1e-5)
+    assert not (run / ".lock").exists()  # the lock goes with the run
+    # a resume of a run already at its --max-steps does nothing and writes nothing
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
+    code, out, err = rimr(train + ["--resume", "--max-steps", 3], capsys)
+    assert code == 0 and "is at step 4 already (of 3): nothing to do" in err, err
+    assert {p: p.stat().st_mtime_ns for p in run.rglob("*")} == before
     # --overwrite starts afresh: a new log, step 1 again
     code, out, err = rimr(train + ["--overwrite", "--max-steps", 1], capsys)
     assert code == 0 and "done at step 1" in out, err
@@ -186,3 +219,35 @@ def test_rimr_help_does_not_import_the_trainer():
     assert out.returncode == 0, out.stderr[-2000:]
     for name in ("train", "predict", "evaluate", "reproduce", "reconstruct"):
         assert f"  {name} " in out.stdout
+
+
+def test_training_takes_the_preset_that_fits_the_machine(stage2_data, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    small = [a for a in STAGE2 if a not in ("--config", "cpu")]
+    code, _, err = rimr(["train", "stage2", "--data", stage2_data, "--out", tmp_path / "r", "--max-steps", 1,
+                         *small], capsys)
+    assert code == 0, err
+    assert "no --config and no GPU: using the cpu preset (--config paper for the paper's sizes" in err
+    assert "(training config preset stage2-cpu)" in err
+
+
+def test_a_failed_fresh_run_leaves_nothing_and_a_verified_one_says_the_data_is_corrupt(stage2_data, tmp_path,
+                                                                                        capsys):
+    import shutil
+    data = tmp_path / "data"
+    shutil.copytree(stage2_data, data)
+    shard = data / "shard-00000.h5"
+    import h5py
+    with h5py.File(shard, "r") as f:  # a byte inside the first depth chunk (checksummed by HDF5 too)
+        offset = f["camera/depth"].id.get_chunk_info(0).byte_offset
+    raw = bytearray(shard.read_bytes())
+    raw[offset + 16] ^= 0x5A  # flipped bytes, the manifest's sha256 now stale
+    shard.write_bytes(bytes(raw))
+    train = ["train", "stage2", "--data", data, "--out", tmp_path / "run", "--max-steps", 1, *STAGE2]
+    assert f"{shard}: sha256" in error_line(*rimr(train, capsys)[::2])
+    assert not (tmp_path / "run").exists()
+    # --no-verify skips the check: the damaged chunk is then found when a batch reads it, in a loader
+    # worker or not, and the run folder made for the run goes again
+    line = error_line(*rimr(train + ["--no-verify"], capsys)[::2])
+    assert f"{shard}: cannot read camera/depth of sample" in line
+    assert not (tmp_path / "run").exists()
