@@ -7,6 +7,7 @@ folder with `--sample I`. No ground truth is used: the cloud is centred on the m
 """
 from __future__ import annotations
 
+import json
 import tempfile
 from pathlib import Path
 
@@ -31,26 +32,34 @@ from .common import NON_NEGATIVE_INT
 
 
 def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample: int, device: str = "auto",
-                       seed: int = 0) -> dict[str, np.ndarray]:
+                       seed: int = 0, label: str | Path | None = None) -> dict[str, np.ndarray]:
     """{"points" [m, 3], "coarse" [n, 3], "depth" [V, H, W]} in the world frame (metres) for one sample.
 
-    The Stage-1 checkpoint is checked against the data's rig (every field its cubes depend on)."""
+    The Stage-1 checkpoint is checked against the data's rig (every field its cubes depend on), and
+    the sample must hold one view per view of the rig Stage 1 was trained with. Messages name
+    `label` (what the user gave, e.g. a capture folder imported to `data`) or else `data`."""
+    label = label or data
     dev = choose_device(device)
     ds = open_dataset(data)
     if not 0 <= sample < len(ds):
-        raise RimrError(f"{data}: sample {sample} out of range (0..{len(ds) - 1})")
+        raise RimrError(f"{label}: --sample {sample} out of range (0..{len(ds) - 1})")
     rig = ds.rig
     stage1, stage2 = get_stage("stage1"), get_stage("stage2")
-    task, G1 = stage1.load_generator(load_checkpoint(stage1_ckpt, stage="stage1", rig=rig), dev, str(stage1_ckpt))
+    ckpt1 = load_checkpoint(stage1_ckpt, stage="stage1", rig=rig)
+    task, G1 = stage1.load_generator(ckpt1, dev, str(stage1_ckpt))
     task2, G2 = stage2.load_generator(load_checkpoint(stage2_ckpt, stage="stage2", rig=rig), dev, str(stage2_ckpt))
 
     rec = ds.read(sample, ["radar/if", "pose/sensor_to_world"])
+    views = len(rec["radar/if"])
+    trained = json.loads(ckpt1["rig"]).get("views", {}).get("count") if ckpt1.get("rig") else None
+    if trained is not None and views != trained:
+        raise RimrError(f"{label}: sample {sample} has {views} views; the models were trained on {trained}")
     cubes = np.stack([normalize_cube(np.asarray(radar_cube(x, rig), np.float32)) for x in rec["radar/if"]])
     depth = task.predict(G1, torch.from_numpy(cubes).to(dev))
     depth = resize_depth(depth, (rig.camera.height, rig.camera.width)).cpu().numpy()  # V H W
     union = coarse_points(depth, rig.camera.intrinsics, np.asarray(rec["pose/sensor_to_world"], float))
     if len(union) == 0:
-        raise RimrError(f"{data}: sample {sample}: Stage 1 found no surface in any view")
+        raise RimrError(f"{label}: sample {sample}: Stage 1 found no surface in any view")
     center = union.mean(axis=0)
     coarse = resample(union - center, task2.cfg.n_points, "fps", item_rng(seed, sample))
     points = task2.predict(G2, torch.from_numpy(coarse)[None].to(dev))[0].cpu().numpy()
@@ -71,19 +80,27 @@ def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, previ
     for p in (stage1_ckpt, stage2_ckpt):
         if not p.is_file():
             raise RimrError(f"{p}: checkpoint not found")
+    for path, suffix, option in ((out, ".ply", "--out"), (preview, ".png", "--preview")):
+        if path is not None and path.suffix.lower() != suffix:
+            raise RimrError(f"{path}: {option} must be a {suffix} file")
     with tempfile.TemporaryDirectory(prefix="rimr-reconstruct-") as tmp:
         data = input_path
         if (input_path / CAPTURES_FILE).is_file():
             data = import_captures(input_path, Path(tmp) / "captures")
         elif not (input_path / "manifest.json").is_file():
             raise RimrError(f"{input_path}: neither a capture folder ({CAPTURES_FILE}) nor a dataset (manifest.json)")
-        result = reconstruct_sample(stage1_ckpt, stage2_ckpt, data, sample, device)
+        result = reconstruct_sample(stage1_ckpt, stage2_ckpt, data, sample, device, label=input_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_ply(out, result["points"].astype(np.float32),
               comment=f"rimr reconstruct, world frame, metres, from {input_path} sample {sample}")
+    if preview is not None:
+        try:
+            _preview(result, preview)
+        except BaseException:  # the command writes both files or neither
+            out.unlink(missing_ok=True)
+            raise
     click.echo(f"rimr: wrote {out} ({len(result['points'])} points)")
     if preview is not None:
-        _preview(result, preview)
         click.echo(f"rimr: wrote {preview}")
 
 
@@ -97,7 +114,7 @@ def _preview(result: dict, path: Path) -> None:
         ax.set_title(f"Stage-1 depth, view {v}", fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
-    for k, (key, title) in enumerate((("coarse", "coarse input (4 views)"), ("points", "Stage-2 output"))):
+    for k, (key, title) in enumerate((("coarse", f"coarse input ({views} views)"), ("points", "Stage-2 output"))):
         ax = fig.add_subplot(2, 2, 3 + k, projection="3d")
         p = result[key]
         ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=1, c=p[:, 2], cmap="viridis")

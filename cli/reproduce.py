@@ -173,7 +173,7 @@ def _rimr(args: list[str]) -> None:
 @click.command("reproduce")
 @click.argument("experiment", type=click.Choice(EXPERIMENTS))
 @click.option("--scale", type=click.Choice(SCALES), default="smoke", show_default=True,
-              help="smoke: minutes (CI); small: <= ~2 h on a 2-core CPU; paper: the paper's sizes (GPU).")
+              help="smoke: minutes (CI); small: about 40 min on a 2-core CPU; paper: the paper's sizes (GPU).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Folder for data, runs and report.md.")
 @click.option("--meshes", default=None, help="Mesh folder [default: the plan's, e.g. assets/cars].")
 @click.option("--workers", type=POSITIVE_INT, default=2, show_default=True, help="Generation worker processes.")
@@ -183,9 +183,6 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
     """Generate the dataset, train Stage 1, predict depth, train the Stage-2 variants, evaluate, report."""
 
     plan = load_plan(experiment, scale)
-    libraries = library_versions(TRAINING_LIBRARIES + SHARD_LIBRARIES + BACKEND_LIBRARIES["embree"])
-    pinning = _pinning(libraries)
-    click.echo(f"rimr reproduce: library versions {pinning}", err=True)
     unknown = sorted(set(plan.variants) - set(VARIANTS))
     if unknown:
         raise RimrError(f"reproduction plan {experiment}-{scale}: variants {unknown} unknown; known: "
@@ -193,8 +190,28 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
     mesh_dir = Path(meshes).resolve() if meshes else _resolve_meshes(plan.meshes)
     if not mesh_dir.exists():
         raise RimrError(f"{mesh_dir}: mesh folder not found")
+    from rimr.dataset.generate import build_config
+    # every mesh is loaded and checked here, before the first file is written
+    gen_config = build_config([mesh_dir], orientations=plan.orientations, rig=plan.rig, scenario=plan.scenario,
+                              seed=seed, quality=plan.quality, split=plan.split, test_fraction=plan.test_fraction)
+    libraries = library_versions(TRAINING_LIBRARIES + SHARD_LIBRARIES + BACKEND_LIBRARIES["embree"])
+    pinning = _pinning(libraries)
+    click.echo(f"rimr reproduce: library versions {pinning}", err=True)
     out = out.resolve()
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        _reproduce(plan, out, experiment, scale, meshes, mesh_dir, gen_config, workers, seed, device, libraries,
+                   pinning)
+    except BaseException:
+        if created and {p.name for p in out.iterdir()} <= {STATE_FILE}:  # no step left anything to resume
+            shutil.rmtree(out)
+        raise
+
+
+def _reproduce(plan: ReproducePlan, out: Path, experiment: str, scale: str, meshes, mesh_dir: Path, gen_config,
+               workers: int, seed: int, device: str, libraries: dict, pinning: str) -> None:
+    """The steps of `rimr reproduce` into the folder `out` (see the module docstring)."""
     steps = Steps(out)
     command = shlex.join(["rimr", "reproduce", experiment, "--scale", scale, "--out", str(out)]
                          + (["--meshes", meshes] if meshes else []) + ["--seed", str(seed)])
@@ -204,10 +221,6 @@ def reproduce_command(experiment, scale, out, meshes, workers, seed, device) -> 
            "--quality", plan.quality, "--rig", plan.rig, "--scenario", plan.scenario, "--seed", str(seed),
            "--workers", str(workers)]
     gen += ["--split", plan.split] if plan.split else ["--test-fraction", str(plan.test_fraction)]
-    from rimr.dataset.generate import build_config
-    gen_config = build_config([mesh_dir], orientations=plan.orientations, rig=plan.rig, scenario=plan.scenario,
-                              seed=seed, quality=plan.quality, split=plan.split, test_fraction=plan.test_fraction,
-                              check_meshes=False)
     steps.run("generate", gen, [], [data / "manifest.json"], lambda resume: _invoke(sim_cli, gen),
               inputs=gen_config.config_hash)
 

@@ -63,6 +63,8 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
     from rimr.simulator.radar.rig import load_rig
     from rimr.simulator.radar.signal import thermal_noise_power_w
     from rimr.simulator.radar.targets import PointTarget, check_in_range, received_power_w
+    from rimr.simulator.errors import RimrError
+    from rimr.simulator.files import atomic_folder
     from rimr.simulator.geometry import spherical_to_sensor
 
     targets = [PointTarget.parse(s) for s in target_specs]
@@ -83,16 +85,19 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
         "radar/rx": rig.rx_positions_m.astype(np.float32),
         "sample/seed": np.array([seed], np.int64),
     }
-    out_dir.mkdir(parents=True, exist_ok=True)
-    digest = write_shard(out_dir / SHARD_NAME, arrays,
-                         {"rig": rig.to_json(), "scene": scene, "generator": generator})
-    write_manifest(out_dir, [{"file": SHARD_NAME, "num_samples": 1, "sha256": digest}],
-                   config_hash=config_hash, split=None,
-                   extra={"rig": rig.name, "scene": scene, "generator": generator})
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise RimrError(f"{out_dir}: exists and is not empty; choose another --out")
+    with atomic_folder(out_dir, replace=out_dir.exists()) as tmp:  # the whole folder or nothing
+        digest = write_shard(tmp / SHARD_NAME, arrays, {"rig": rig.to_json(), "scene": scene, "generator": generator})
+        write_manifest(tmp, [{"file": SHARD_NAME, "num_samples": 1, "sha256": digest}],
+                       config_hash=config_hash, split=None,
+                       extra={"rig": rig.name, "scene": scene, "generator": generator})
+        if dca1000:
+            write_capture(tmp / CAPTURE_NAME, x, rig)
     click.echo(f"wrote {out_dir / SHARD_NAME} (radar/if {list(arrays['radar/if'].shape)}, rig {rig.name})")
     if dca1000:
-        bin_path, side = write_capture(out_dir / CAPTURE_NAME, x, rig)
-        click.echo(f"wrote {bin_path} + {side.name} ({bin_path.stat().st_size} bytes)")
+        bin_path = out_dir / CAPTURE_NAME
+        click.echo(f"wrote {bin_path} + {bin_path.with_suffix('.json').name} ({bin_path.stat().st_size} bytes)")
 
     # what the user should see in a capture of the same targets: predicted power and measured peaks
     cube = radar_cube(x, rig)  # Az El R

@@ -167,7 +167,7 @@ COMMANDS = StageCommands(
     stage="stage1",
     predict=predict, predict_options=_TASK_OPTIONS,
     predict_help="Write predicted depth for every sample and view as a dataset in the shard format.\n\n"
-                 "The folder mirrors DATA's shards and split, with `camera/depth` replaced by predictions at "
+                 "The folder mirrors the --data folder's shards and split, with `camera/depth` replaced by predictions at "
                  "the camera's resolution, the pose, intrinsics, object and sample groups copied, and no radar "
                  "group (dataset/predictions.py).",
     evaluate=evaluate,

@@ -9,8 +9,8 @@ the bodies of predict and evaluate. Everything else is here, once:
 - a training holds a lock on its run folder (`RUN/.lock`, gone when it ends): a second training
   into the same folder is refused. A fresh run that fails before its first checkpoint leaves
   nothing behind (a folder it made goes too); one with a checkpoint stays resumable;
-- the data is verified against its manifest's sha256 once per command (train, predict, evaluate),
-  unless --no-verify;
+- the data is verified once per command (train, predict, evaluate): every shard's sha256 against
+  the manifest and every value the stage reads found finite, unless --no-verify;
 - without --config, training takes the `paper` preset where a GPU is and `cpu` where none is, and
   says so;
 - checkpoints are read through the stage registry (models/stages.py): the stage and the data's rig
@@ -45,8 +45,9 @@ RUN_FILES = ("checkpoint.pt", "log.csv", "config.json", "tb", "images")
 CHECKPOINT = "checkpoint.pt"
 #: the lock a training holds on its run folder
 LOCK = ".lock"
-#: data verification of --no-verify and of the default
-VERIFY = {True: "quick", False: "checksum"}
+#: data verification of --no-verify and of the default: the sha256 of every shard and every value
+#: the stage reads found finite (`shards.open_dataset`), once per command
+VERIFY = {True: "quick", False: "full"}
 
 
 def hms(seconds: float) -> str:
@@ -104,7 +105,7 @@ class Inference:
     stage: Stage
     device: Any  #: torch.device
     batch_size: int
-    verify: str = "checksum"  #: how the data folder is checked (`shards.open_dataset`)
+    verify: str = "full"  #: how the data folder is checked (`shards.open_dataset`)
 
     def load(self, checkpoint: Path, rig=None, **task_overrides) -> tuple[dict, Any, Any]:
         """(checkpoint dict, task, G) of a checkpoint of this stage, checked against the data's rig."""
@@ -245,7 +246,8 @@ def train_command(spec: StageCommands) -> click.Command:
         click.option("--overwrite", is_flag=True, help="Remove the run in RUN and start afresh."),
         click.option("--max-steps", type=POSITIVE_INT, default=None, help="Stop after this many steps in total."),
         click.option("--split", default="train", show_default=True, help="Split to train on (train, test, all)."),
-        click.option("--no-verify", is_flag=True, help="Skip the sha256 check of the data's shards (done once per run)."),
+        click.option("--no-verify", is_flag=True,
+                     help="Skip the check of the data's sha256 and values (done once per run)."),
     ]
     doc = f"Train {stage.name}: {stage.title}."
     return click.command(stage.name, help=doc)(_with(options + spec.train_options, run))
@@ -264,7 +266,7 @@ def _inference_options(batch_size: int) -> list:
         click.option("--batch-size", type=POSITIVE_INT, default=batch_size, show_default=True),
         click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True),
         click.option("--overwrite", is_flag=True, help="Replace a non-empty --out."),
-        click.option("--no-verify", is_flag=True, help="Skip the sha256 check of the data's shards."),
+        click.option("--no-verify", is_flag=True, help="Skip the check of the data's sha256 and values."),
     ]
 
 

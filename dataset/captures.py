@@ -148,6 +148,9 @@ def import_captures(folder: str | Path, out: str | Path, *, overwrite: bool = Fa
             if "depth" in view:
                 s_depth.append(_read_depth(folder / view["depth"], png_scale,
                                            (rig.camera.height, rig.camera.width)))
+        if len(views) != rig.views.count:
+            raise RimrError(f"{where}: {len(views)} views, rig {rig.name!r} has {rig.views.count}; a sample "
+                            "holds one capture per view of the rig")
         ifs.append(np.stack(s_if))
         poses.append(np.stack(s_pose))
         depths.append(np.stack(s_depth) if len(s_depth) == num_views else None)
@@ -195,6 +198,9 @@ def export_captures(dataset: str | Path, out: str | Path, samples: list[int] | N
     if depth_format not in ("png", "npy"):
         raise RimrError(f"depth format must be png or npy, got {depth_format!r}")
     samples = list(range(len(ds))) if samples is None else samples
+    for i in samples:
+        if not 0 <= i < len(ds):
+            raise RimrError(f"{dataset}: --sample {i} out of range 0..{len(ds) - 1}")
     with atomic_folder(out, replace=out.exists()) as tmp:
         _export(ds, tmp, samples, depth_format, Path(dataset))
     return out

@@ -15,7 +15,7 @@ from rimr.simulator.files import atomic_file
 
 from . import processing
 from .backproject import depth_to_points
-from .shards import check_values, open_dataset, read_manifest
+from .shards import open_dataset, read_manifest
 
 
 def _size(n: float) -> str:
@@ -34,9 +34,7 @@ def describe(root: str | Path, verify: str = "checksum") -> tuple[str, str | Non
     an incomplete dataset is summarised, with the problem saying what is missing."""
     root = Path(root)
     manifest = read_manifest(root)
-    ds = open_dataset(root, verify=verify, allow_partial=True)
-    if verify == "checksum":
-        check_values(ds)
+    ds = open_dataset(root, verify="full" if verify == "checksum" else verify, allow_partial=True)
     lines = []
     split = Counter(ds.split)
     n_bytes = sum(p.stat().st_size for p in ds.shard_files)

@@ -27,6 +27,8 @@ from rimr.simulator.files import atomic_file, sha256_file, write_json
 
 log = logging.getLogger(__name__)
 
+#: how thoroughly `open_dataset` checks a folder, least first
+VERIFY_LEVELS = ("none", "quick", "checksum", "full")
 #: version of the shard layout of docs/contract.md; readers refuse other versions
 SCHEMA_VERSION = 2
 MANIFEST_NAME = "manifest.json"
@@ -515,16 +517,16 @@ def check_layout(path: Path, layout: dict[str, tuple[str, tuple[int, ...]]], num
                                 f"{what}")
 
 
-def check_values(ds: ShardDataset) -> None:
-    """Read every float and complex array of every shard, one sample at a time, and refuse the first
-    non-finite value, naming the shard, the array and the sample (`ShardDataset._read` does the
-    same for what a loader reads)."""
+def check_values(ds: ShardDataset, keys: Sequence[str] | None = None) -> None:
+    """Read every float and complex array of every shard (or those of `keys`), one sample at a time,
+    and refuse the first that cannot be read or holds a non-finite value, naming the shard, the array
+    and the sample (`ShardDataset._read` does the same for what a loader reads)."""
     for shard, path in enumerate(ds.shard_files):
         f = ds._file(shard)
-        keys: list[str] = []
-        f.visititems(lambda name, obj: keys.append(name) if isinstance(obj, h5py.Dataset) and obj.dtype.kind in "fc"
+        found: list[str] = []
+        f.visititems(lambda name, obj: found.append(name) if isinstance(obj, h5py.Dataset) and obj.dtype.kind in "fc"
                      else None)
-        for key in sorted(keys):
+        for key in sorted(k for k in found if keys is None or k in keys):
             if is_static(key):
                 ds._read(shard, key, ())
                 continue
@@ -544,15 +546,17 @@ def open_dataset(root: str | Path, verify: str = "checksum", allow_partial: bool
                  require: Sequence[str] = (), reader: str = "the reader") -> ShardDataset:
     """Open a dataset folder after checking it against its manifest.
 
-    verify: "checksum" (sha256 of every shard, the default), "quick" (every shard exists, opens, has
-    the right schema and a layout that fits the contract and its rig), or "none". Every shard must
+    verify: "checksum" (sha256 of every shard, the default), "full" (that, and every value of the
+    arrays in `require`, or of all float arrays, read and found finite: `check_values`), "quick"
+    (every shard exists, opens, has the right schema and a layout that fits the contract and its
+    rig), or "none". Every shard must
     hold the arrays in `require` (what `reader`, e.g. "Stage 1", needs) and, for a generated dataset, every array
     its config made (`expected_keys`), and all shards the same arrays. A dataset whose manifest lists
     fewer shards than planned (an interrupted or partial run) is refused unless `allow_partial`.
     Problems raise RimrError naming the file. All HDF5 handles opened here are closed before returning.
     """
-    if verify not in ("checksum", "quick", "none"):
-        raise ValueError(f"verify must be 'checksum', 'quick' or 'none', got {verify!r}")
+    if verify not in VERIFY_LEVELS:
+        raise ValueError(f"verify must be one of {', '.join(VERIFY_LEVELS)}, got {verify!r}")
     root = Path(root)
     manifest = read_manifest(root)
     if not manifest["shards"]:
@@ -575,7 +579,7 @@ def open_dataset(root: str | Path, verify: str = "checksum", allow_partial: bool
             if not path.is_file():
                 raise RimrError(f"{path}: shard listed in the manifest is missing")
             continue
-        shard_attrs, layout = read_shard_header(path, entry["sha256"], verify)
+        shard_attrs, layout = read_shard_header(path, entry["sha256"], "checksum" if verify == "full" else verify)
         if attrs is None:
             attrs, first_keys = shard_attrs, set(layout)
             from rimr.simulator.radar.rig import Rig
@@ -590,4 +594,10 @@ def open_dataset(root: str | Path, verify: str = "checksum", allow_partial: bool
         check_layout(path, layout, int(entry["num_samples"]), required, rig)
     if attrs is None:
         attrs = check_shard(root / manifest["shards"][0]["file"], None, "quick")
-    return ShardDataset(root, manifest, attrs)
+    ds = ShardDataset(root, manifest, attrs)
+    if verify == "full":
+        try:
+            check_values(ds, require or None)
+        finally:
+            ds.close()
+    return ds

@@ -6,13 +6,15 @@ step and epoch, the config (`Config.to_dict()`), the rig JSON of the training da
 description, the RNG states (numpy's as plain data) and the task's extra state. It is read with
 `torch.load(weights_only=True)`, whose unpickler builds nothing else: a file that holds any other
 object (a crafted checkpoint, or one written by rimr before CHECKPOINT_VERSION 2, whose numpy RNG
-state was a pickled array) is refused before anything in it runs.
+state was a pickled array) is refused before anything in it runs. Every entry's CRC-32 is checked
+first, so a damaged file is refused rather than loaded with changed weights.
 """
 from __future__ import annotations
 
 import pickle
 import random
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -57,11 +59,26 @@ def save_checkpoint(state: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
+def _check_crc(path: Path) -> None:
+    """A torch.save file is a zip archive with a CRC-32 per entry, which torch.load does not check:
+    a flipped byte in a tensor would load as a silently changed weight. Check every entry."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except zipfile.BadZipFile:
+        raise RimrError(f"{path}: not a readable checkpoint (not a torch.save file)") from None
+    except (OSError, EOFError) as exc:
+        raise RimrError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if bad is not None:
+        raise RimrError(f"{path}: damaged: {bad} fails its CRC check (a copy went wrong, or the file was changed)")
+
+
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load a trainer checkpoint with `weights_only=True`; a one-line RimrError if it is not one."""
     path = Path(path)
     if not path.is_file():
         raise RimrError(f"{path}: checkpoint not found")
+    _check_crc(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:

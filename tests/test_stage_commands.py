@@ -251,3 +251,27 @@ def test_a_failed_fresh_run_leaves_nothing_and_a_verified_one_says_the_data_is_c
     line = error_line(*rimr(train + ["--no-verify"], capsys)[::2])
     assert f"{shard}: cannot read camera/depth of sample" in line
     assert not (tmp_path / "run").exists()
+
+
+def test_a_loader_workers_error_reaches_the_user_as_its_message(runs, stage1_data, tmp_path, capsys):
+    """A corrupt chunk in a later shard, found by a DataLoader worker process of predict (the data
+    check skipped): the user sees the worker's one-line message, not torch's re-raised traceback,
+    and no prediction folder is left (the first shard had been predicted already)."""
+    import shutil
+
+    import h5py
+    data = tmp_path / "data"
+    shutil.copytree(stage1_data, data)
+    shard = data / "shard-00001.h5"
+    with h5py.File(shard, "r") as f:
+        offset = f["radar/if"].id.get_chunk_info(0).byte_offset
+    raw = bytearray(shard.read_bytes())
+    raw[offset + 64] ^= 0xFF
+    shard.write_bytes(bytes(raw))
+    out = tmp_path / "pred"
+    code, _, err = rimr(["predict", "stage1", "--checkpoint", runs["stage1"] / "checkpoint.pt", "--data", data,
+                         "--out", out, "--workers", 2, "--no-verify"], capsys)
+    line = error_line(code, err)
+    assert line.startswith(f"rimr: error: {shard}: cannot read radar/if of sample 2 (") and "Traceback" not in err
+    assert "shard-00000.h5: 4 views predicted" in err  # the worker error came after the first shard
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]

@@ -32,6 +32,8 @@ SIDECAR_FORMAT = "rimr-dca1000"
 SIDECAR_VERSION = 1
 _WORD_BYTES = 2  # int16
 _REQUIRED_FRAME_KEYS = ("num_frames", "chirps_per_frame", "num_rx", "num_samples")
+#: the chirp settings a sidecar records (and `Capture.to_if` checks against the rig)
+_CHIRP_KEYS = ("start_freq_hz", "slope_hz_per_s", "num_samples", "sample_rate_hz")
 
 
 def sidecar_path(bin_path: str | Path) -> Path:
@@ -93,8 +95,7 @@ def write_capture(bin_path: str | Path, if_samples: np.ndarray, rig: Rig) -> tup
         "layout": "int16 little-endian, complex, 2 LVDS lanes: I(n) I(n+1) Q(n) Q(n+1); "
                   "frame -> chirp (TDM order) -> RX -> sample",
         "bin_file": Path(bin_path).name,
-        "chirp": {k: getattr(rig.chirp, k) for k in
-                  ("start_freq_hz", "slope_hz_per_s", "num_samples", "sample_rate_hz")},
+        "chirp": {k: getattr(rig.chirp, k) for k in _CHIRP_KEYS},
         "frame": frame_config(rig, frames, lead),
         "adc": {"bits": rig.receiver.adc_bits,
                 "full_scale_amplitude_sqrt_w": rig.receiver.full_scale_amplitude},
@@ -141,6 +142,11 @@ class Capture:
         rig = rig or self.rig
         if rig is None:
             raise RimrError(f"{sidecar_path(self.path)}: no rig in the sidecar; pass one")
+        chirp = self.meta.get("chirp") or {}
+        for key in _CHIRP_KEYS:  # a capture is only read right with the chirp it was recorded with
+            if key in chirp and not np.isclose(float(chirp[key]), float(getattr(rig.chirp, key)), rtol=1e-9):
+                raise RimrError(f"{sidecar_path(self.path)}: chirp.{key} = {chirp[key]!r}, rig {rig.name!r} has "
+                                f"{getattr(rig.chirp, key)!r}")
         f, c, r, n, _ = self.codes.shape
         per_frame = len(rig.array.tdm_order) * len(rig.array.rx)
         if (c * r, n) != (per_frame, rig.chirp.num_samples):
@@ -176,6 +182,13 @@ def read_capture(bin_path: str | Path) -> Capture:
                         f"{[frame[k] for k in _REQUIRED_FRAME_KEYS]}") from None
     if min(shape) < 1 or shape[-1] % 2:
         raise RimrError(f"{side}: frame sizes {list(shape)} must be positive with an even sample count")
+    chirp = meta.get("chirp")
+    if chirp is not None:
+        if not isinstance(chirp, dict):
+            raise RimrError(f"{side}: 'chirp' must be an object")
+        if "num_samples" in chirp and chirp["num_samples"] != shape[3]:
+            raise RimrError(f"{side}: chirp.num_samples = {chirp['num_samples']!r} contradicts "
+                            f"frame.num_samples = {shape[3]}")
     expected = int(np.prod(shape, dtype=np.int64)) * 2 * _WORD_BYTES
     actual = path.stat().st_size
     if actual != expected:

@@ -94,5 +94,5 @@ def check_in_range(targets: list[PointTarget], rig: Rig) -> None:
     """Refuse targets beyond the rig's unambiguous range (they would alias to a wrong range)."""
     for t in targets:
         if t.range_m >= rig.chirp.max_range_m:
-            raise RimrError(f"target at {t.range_m} m is beyond the max range "
+            raise RimrError(f"--target at {t.range_m} m is beyond the max range "
                             f"{rig.chirp.max_range_m:.2f} m of rig {rig.name!r}")
