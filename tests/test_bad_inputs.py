@@ -410,6 +410,13 @@ case("preview NaN in radar/if", at("data/shard-00000.h5"))(
 case("preview --sample past the end", option("--sample"))(
     lambda ws, s: ["sim", "preview", s.data, "--sample", 99, "--out", ws / "p.png"])
 case("preview --out not a PNG", at("p.jpg"))(lambda ws, s: ["sim", "preview", s.data, "--out", ws / "p.jpg"])
+@case("merge into a folder of the user's files", at("mine"))
+def _(ws, s):
+    (ws / "mine").mkdir()
+    (ws / "mine" / "keep.txt").write_text("mine")
+    return ["sim", "merge", s.data, "--out", ws / "mine"]
+
+
 case("merge a folder without manifests", at("plain"))(
     lambda ws, s: (ws / "plain").mkdir() or ["sim", "merge", ws / "plain", "--out", ws / "merged"])
 

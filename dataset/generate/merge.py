@@ -10,14 +10,16 @@ from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file, sha256_file
 
 from ..shards import read_manifest, write_manifest
+from .plan import check_output_folder
 
 
 def merge_datasets(inputs: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
     """Join the parts of a split run (`--num-shards K`) into one dataset with `manifest.json`.
 
     `inputs` are folders holding part manifests (and their shards); `out` may be one of them. Shards
-    are checked against their sha256 and copied (hard-linked where possible) into `out`. Returns the
-    merged manifest; it lists which planned shards are still missing, if any.
+    are checked against their sha256 and copied (hard-linked where possible) into `out`, which must
+    be one of them, new, empty or a dataset (`plan.check_output_folder`). Returns the merged
+    manifest; it lists which planned shards are still missing, if any.
     """
     out = Path(out)
     parts: list[tuple[Path, dict]] = []
@@ -33,6 +35,8 @@ def merge_datasets(inputs: Sequence[str | Path], out: str | Path) -> dict[str, A
         if data["config_hash"] != chash:
             raise RimrError(f"{folder}: config hash {data['config_hash'][:12]} differs from "
                             f"{chash[:12]}: these parts come from different configurations")
+    if not any(out.resolve() == folder.resolve() for folder, _ in parts):
+        check_output_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     entries: dict[int, dict] = {}
     for folder, data in parts:
