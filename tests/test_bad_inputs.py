@@ -175,11 +175,11 @@ def noise_bytes(n: int = 4000) -> bytes:
 class Case:
     """One bad input: `make(ws, shared)` builds it in the case's folder `ws` and returns the command
     line (a list whose first item is "sim" or "rimr"); `names(ws, shared)` is what the error line must
-    contain: the file or the option at fault."""
+    contain (a string, or several): the file or the option at fault."""
 
     id: str
     make: Callable[[Path, Shared], list]
-    names: Callable[[Path, Shared], str]
+    names: Callable[[Path, Shared], str | tuple[str, ...]]
 
 
 def gen(s: Shared, out: Path, *extra) -> list:
@@ -271,6 +271,9 @@ case("random bytes named .obj", at("meshes/noise.obj"))(gen_mesh({"noise.obj": n
 case("random bytes named .glb", at("meshes/noise.glb"))(gen_mesh({"noise.glb": noise_bytes()}))
 case("random bytes named .stl", at("meshes/noise.stl"))(gen_mesh({"noise.stl": noise_bytes()}))
 case("an OBJ without faces", at("meshes/empty.obj"))(gen_mesh({"empty.obj": "# nothing\nv 0 0 0\n"}))
+case("two bad meshes and a good one: the first named, the others counted",
+     lambda ws, s: (str(ws / "meshes" / "a.obj"), "(and 1 more of 3 meshes"))(
+    gen_mesh({"a.obj": "v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "box.obj": BOX, "c.obj": noise_bytes()}))
 case("a car in millimetres", option("box.obj"))(
     gen_mesh({"box.obj": trimesh.creation.box((4200.0, 1800.0, 1400.0))}, BOX_SIDECAR))
 case("a car upside down", option("car.glb"))(
@@ -667,5 +670,7 @@ def test_bad_input(bad: Case, shared: Shared, tmp_path: Path, capsys):
     lines = err.splitlines()
     assert len(lines) == 1, err
     assert lines[0].startswith(("rimr-sim: error: ", "rimr: error: ")), lines[0]
-    assert bad.names(ws, shared) in lines[0], lines[0]
+    named = bad.names(ws, shared)
+    for words in (named,) if isinstance(named, str) else named:
+        assert words in lines[0], lines[0]
     assert snapshot(ws, shared.root, shared.meshes) == before

@@ -189,12 +189,15 @@ def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None
     """Mesh files (folders expand to the meshes their sidecar lists) -> plan entries.
 
     With `check`, every mesh is loaded once here, so a bad file, wrong units (the loader's size check)
-    or an unknown material stops the run before anything is written.
+    or an unknown material stops the run before anything is written. Every mesh is tried: the error
+    names the first failure and how many more there are.
     """
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     entries: list[MeshEntry] = []
     seen: set[str] = set()
-    for f in meshio.mesh_files(paths):
+    failed: list[str] = []
+    files = meshio.mesh_files(paths)
+    for f in files:
         table, side = meshio.sidecar_entry(f)
         hints = {k: v for k, v in side.items() if k != "file"}
         hints.update(overrides)
@@ -202,15 +205,21 @@ def resolve_meshes(paths: Sequence[str | Path], overrides: dict[str, Any] | None
         if name in seen:
             raise RimrError(f"{f}: mesh name {name!r} given twice")
         seen.add(name)
+        category = str(hints.get("category", "generic"))
         if check:
-            asset = meshio.load_mesh(f, name=name, **{k: v for k, v in hints.items() if k != "file"})
-            category = asset.category
-        else:
-            category = str(hints.get("category", "generic"))
+            try:
+                category = meshio.load_mesh(f, name=name, **{k: v for k, v in hints.items() if k != "file"}).category
+            except RimrError as exc:
+                failed.append(str(exc))
+                continue
         with open(f, "rb") as fh:
             h = hashlib.file_digest(fh, "sha256")
         h.update(json.dumps(hints, sort_keys=True).encode())
         entries.append(MeshEntry(name, str(f.resolve()), category, h.hexdigest(), hints))
+    if failed:
+        more = f" (and {len(failed) - 1} more of {len(files)} meshes; `rimr-sim meshes` shows every check)" \
+            if len(failed) > 1 else ""
+        raise RimrError(failed[0] + more)
     return tuple(entries)
 
 
