@@ -41,7 +41,7 @@ def test_meshes_reports_sizes_axes_parts_materials_and_every_verdict(tmp_path, c
     assert "check size: ok" in car_part and "check upright: ok" in car_part
     # the centimetre box: refused for its size with the unit that fits; still every check is shown
     assert "check size: error: 420.0 m long for a van" in box_part and "scale_to_m = 0.01 (cm)" in box_part
-    assert "check upright:" in box_part
+    assert "check upright: skipped: the size check failed, so the axes may be wrong" in box_part
     assert "cannot load:" in nan_part and "non-finite vertex" in nan_part
     assert out.rstrip().endswith("3 meshes: 1 pass every check, 2 fail")
 

@@ -208,6 +208,8 @@ def test_sizes_are_checked_in_length_width_and_height_per_class():
     assert from_trimesh(ambulance, name="amb", category="van")
     fire = trimesh.creation.box((10.5, 2.5, 3.3))
     assert size_class("fire-truck") == "truck" and from_trimesh(fire, name="f", category="fire-truck")
+    with pytest.raises(RimrError, match=r"as loaded it fits class pickup, van: is the category right\?"):
+        from_trimesh(trimesh.creation.box((5.7, 2.5, 1.9)), name="pickup", category="sedan")  # a pickup's width
     tall = trimesh.creation.box((4.5, 1.8, 9.5))  # the length is right, the height is not
     with pytest.raises(RimrError, match=r"9.5 m high for a sedan \(expected 0.9-2.1 m"):
         from_trimesh(tall, name="tall", category="sedan")

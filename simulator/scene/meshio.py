@@ -502,7 +502,8 @@ def build_asset(raw: list[RawPart], o: MeshOptions, *, source: str, check: bool 
 # -- checks ------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Verdict:
-    """One check of a loaded object: level "ok", "warning" or "error", and what it found."""
+    """One check of a loaded object: level "ok", "warning", "error" or "skipped" (not judged, as an
+    earlier check failed), and what it found."""
 
     check: str
     level: str
@@ -627,14 +628,20 @@ def mesh_checks(asset: MeshAsset) -> list[Verdict]:
                      f"sedan, van, truck) in {SIDECAR_NAME} for a check that knows its size")
         else:
             hint = _fitting_import(asset, limits)
+            classes = [c for c, lim in SIZE_CLASSES.items() if c not in ("generic", cls) and _fits(size, lim)]
             if hint is not None:
                 text += f"; {hint}"
+            elif classes:
+                text += f"; as loaded it fits class {', '.join(classes)}: is the category right?"
             else:
                 mid = math.sqrt(limits[0][0] * limits[0][1])
                 text += f"; scale_to_m would need to be about {float(asset.meta.get('scale_to_m', 1.0)) * mid / size[0]:.3g}"
         verdicts.append(Verdict("size", "error", text))
     if cls in VEHICLE_CLASSES:
-        verdicts.append(_upright(asset))
+        if bad:  # with the axes in doubt, top and bottom are too
+            verdicts.append(Verdict("upright", "skipped", "the size check failed, so the axes may be wrong"))
+        else:
+            verdicts.append(_upright(asset))
     return verdicts
 
 
