@@ -33,10 +33,10 @@ from torch.utils.data import DataLoader, Dataset
 
 from rimr.models.config import parse_override
 from rimr.models.device import DEVICES, choose_device
-from rimr.models.stages import Stage, config_from_dict, get_stage, load_checkpoint, load_config
+from rimr.models.stages import Stage, check_checkpoint, config_from_dict, get_stage, load_checkpoint, load_config
 from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
-from rimr.simulator.files import atomic_folder, exclusive_lock
+from rimr.simulator.files import atomic_folder, check_folder_path, exclusive_lock
 
 from .common import POSITIVE_INT, raise_if_interrupted
 
@@ -175,11 +175,7 @@ def train_command(spec: StageCommands) -> click.Command:
     stage = get_stage(spec.stage)
 
     def run(data, out, config_name, overrides, resume, overwrite, max_steps, split, no_verify, **options) -> None:
-        for parent in [out, *out.parents]:
-            if parent.exists():
-                if not parent.is_dir():
-                    raise RimrError(f"{out}: {'is' if parent == out else f'{parent} is'} a file, not a run folder")
-                break
+        check_folder_path(out, "run folder")
         created = not out.exists()
         out.mkdir(parents=True, exist_ok=True)
         lock = exclusive_lock(out / LOCK, f"{out}: another rimr train is running in this run folder") \
@@ -217,12 +213,12 @@ def train_command(spec: StageCommands) -> click.Command:
             raise RimrError(f"{data}: no {stage.name} items in split {split or 'all'!r}")
         rig = ds.data.rig
         if ckpt is not None:  # the checkpoint's rig against the data's, before anything runs
-            load_checkpoint(out / CHECKPOINT, stage=stage.name, rig=rig)
+            check_checkpoint(ckpt, out / CHECKPOINT, rig=rig)
         info = {"data": str(data), "split": split or "all", **stage.data_info(ds)}
         trainer = Trainer(config, ds, out, functools.partial(stage.make_task, rig=rig), data_info=info,
                           rig_json=ds.data.attrs.get("rig"), on_log=progress)
         if not fresh:
-            trainer.resume()
+            trainer.resume(ckpt=ckpt)
             end = trainer.total_steps if max_steps is None else min(max_steps, trainer.total_steps)
             if trainer.step >= end:
                 click.echo(f"rimr: {out} is at step {trainer.step} already (of {end}): nothing to do", err=True)

@@ -109,7 +109,12 @@ def rig_differences(trained: dict[str, Any], data: dict[str, Any], sections: tup
 def load_checkpoint(path: str | Path, stage: str | None = None, rig: Rig | None = None) -> dict[str, Any]:
     """Read a checkpoint (models/checkpoints.py); with `stage`, refuse one of another stage; with the
     data's `rig`, refuse a model trained on a rig that differs in a field the stage depends on."""
-    ckpt = read_checkpoint(path)
+    return check_checkpoint(read_checkpoint(path), path, stage, rig)
+
+
+def check_checkpoint(ckpt: dict[str, Any], path: str | Path, stage: str | None = None,
+                     rig: Rig | None = None) -> dict[str, Any]:
+    """`load_checkpoint`'s checks of a checkpoint already read from `path`; returns it."""
     if stage is not None and ckpt.get("stage") != stage:
         raise RimrError(f"{path}: is a {ckpt.get('stage')!r} checkpoint, not {stage!r}")
     if rig is not None:

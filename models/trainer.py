@@ -43,7 +43,7 @@ from rimr.simulator.files import atomic_file, write_json
 from .checkpoints import rng_state, save_checkpoint, set_rng_state
 from .config import Config
 from .device import choose_device
-from .stages import load_checkpoint
+from .stages import check_checkpoint, load_checkpoint
 from .task import GanTask
 
 log = logging.getLogger(__name__)
@@ -202,10 +202,12 @@ class Trainer:
             self.task.load_extra_state(ckpt["extra"])
         self.step = int(ckpt["step"])
 
-    def resume(self, path: str | Path | None = None) -> None:
-        """Continue from a checkpoint (default RUN/checkpoint.pt) of this stage and this data's rig."""
+    def resume(self, path: str | Path | None = None, ckpt: dict[str, Any] | None = None) -> None:
+        """Continue from a checkpoint (default RUN/checkpoint.pt) of this stage and this data's rig;
+        `ckpt`: the checkpoint already read from `path`."""
         path = Path(path) if path else self.run_dir / "checkpoint.pt"
-        ckpt = load_checkpoint(path, stage=self.config.stage)
+        ckpt = check_checkpoint(ckpt, path, stage=self.config.stage) if ckpt is not None else \
+            load_checkpoint(path, stage=self.config.stage)
         if self.rig_json is not None and ckpt.get("rig") not in (None, self.rig_json):
             raise RimrError(f"{path}: was trained on data with another rig than this run's data")
         self.load_state_dict(ckpt, str(path))

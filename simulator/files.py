@@ -105,6 +105,18 @@ def atomic_folder(path: str | Path, *, replace: bool = False) -> Iterator[Path]:
         raise
 
 
+def check_folder_path(path: str | Path, what: str = "folder") -> None:
+    """Refuse a path that cannot be (or become) a folder: it is a file, or a parent of it is (a
+    RimrError naming both, instead of NotADirectoryError from deep inside a writer)."""
+    path = Path(path)
+    for parent in [path, *path.parents]:
+        if parent.exists():
+            if not parent.is_dir():
+                where = "is" if parent == path else f"{parent} is"
+                raise RimrError(f"{path}: {where} a file, not a {what}")
+            return
+
+
 def sha256_file(path: str | Path) -> str:
     """Hex sha256 of a file's bytes."""
     with open(path, "rb") as f:

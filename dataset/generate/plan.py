@@ -22,7 +22,7 @@ from typing import Any
 import h5py
 
 from rimr.simulator.errors import RimrError
-from rimr.simulator.files import sha256_file
+from rimr.simulator.files import check_folder_path, sha256_file
 from rimr.simulator.provenance import BACKEND_LIBRARIES, SHARD_LIBRARIES, code_revision, generator
 
 from ..shards import write_manifest
@@ -49,11 +49,7 @@ _OWN_LEFTOVERS = re.compile(r"(\.lock-\d+-of-\d+|(shard-\d{5}\.h5|manifest(\.par
 def check_output_folder(out: Path) -> None:
     """Refuse an --out that cannot become a dataset: a file, a folder below a file, or a non-empty
     folder with no manifest (the user's files, not a dataset to resume)."""
-    for parent in [out, *out.parents]:
-        if parent.exists():
-            if not parent.is_dir():
-                raise RimrError(f"{out}: {'is' if parent == out else f'{parent} is'} a file, not a folder")
-            break
+    check_folder_path(out)
     if not out.is_dir() or any(out.glob("manifest*.json")):
         return
     foreign = sorted(p.name for p in out.iterdir() if not _OWN_LEFTOVERS.fullmatch(p.name))
