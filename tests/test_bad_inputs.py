@@ -420,6 +420,13 @@ def _(ws, s):
     return ["sim", "merge", s.data, "--out", ws / "mine"]
 
 
+@case("merge a part whose second shard is damaged", at("data/shard-00001.h5"))
+def _(ws, s):
+    data = copy_of(s.data, ws)
+    flip_byte(data / "shard-00001.h5")
+    return ["sim", "merge", data, "--out", ws / "merged"]  # shard 0 is fine: it must not be copied alone
+
+
 case("merge a folder without manifests", at("plain"))(
     lambda ws, s: (ws / "plain").mkdir() or ["sim", "merge", ws / "plain", "--out", ws / "merged"])
 

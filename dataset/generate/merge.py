@@ -37,8 +37,9 @@ def merge_datasets(inputs: Sequence[str | Path], out: str | Path) -> dict[str, A
                             f"{chash[:12]}: these parts come from different configurations")
     if not any(out.resolve() == folder.resolve() for folder, _ in parts):
         check_output_folder(out)
-    out.mkdir(parents=True, exist_ok=True)
+    # every shard is checked before the first is copied, so a bad part leaves `out` as it was
     entries: dict[int, dict] = {}
+    sources: dict[int, Path] = {}
     for folder, data in parts:
         for entry in data["shards"]:
             j = int(entry["index"])
@@ -46,16 +47,25 @@ def merge_datasets(inputs: Sequence[str | Path], out: str | Path) -> dict[str, A
                 if entries[j]["sha256"] != entry["sha256"]:
                     raise RimrError(f"{folder / entry['file']}: differs from another copy of shard {j}")
                 continue
-            src, dst = folder / entry["file"], out / entry["file"]
+            src = folder / entry["file"]
             if not src.is_file() or sha256_file(src) != entry["sha256"]:
                 raise RimrError(f"{src}: missing or does not match its manifest sha256")
+            entries[j], sources[j] = dict(entry), src
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        for j, src in sources.items():
+            dst = out / entries[j]["file"]
             if src.resolve() != dst.resolve():
                 with atomic_file(dst) as tmp:
                     try:
                         os.link(src, tmp)
                     except OSError:
                         shutil.copyfile(src, tmp)
-            entries[j] = dict(entry)
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     first = parts[0][1]
     total = int(first.get("total_shards", len(entries)))
     extra = {k: v for k, v in first.items()
