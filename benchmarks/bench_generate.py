@@ -75,7 +75,7 @@ def _breakdown(meshes: str, quality: str) -> dict:
         t0 = time.process_time()
         asset = meshio.load_mesh(entry.path, name=entry.name, **entry.hints)
         t1 = time.process_time()
-        scene, _ = build_scene(scen, asset, sample_seed(config.config_hash, m), rig, orientation=0)
+        scene, _ = build_scene(scen, asset, sample_seed(config.sample_hash, m), rig, orientation=0)
         caster = get_backend("embree").build(scene)
         dcaster = camera.depth_caster(scene, "embree")
         t2 = time.process_time()

@@ -67,7 +67,7 @@ def car_view_paths() -> tuple[PathSet, str]:
     rig, scen, settings = config.rig, ScenarioConfig(**config.scenario), TraceSettings(**config.trace)
     entry = config.meshes[0]
     asset = meshio.load_mesh(entry.path, name=entry.name, **entry.hints)
-    scene, _ = build_scene(scen, asset, sample_seed(config.config_hash, 0), rig, orientation=0)
+    scene, _ = build_scene(scen, asset, sample_seed(config.sample_hash, 0), rig, orientation=0)
     caster = get_backend("embree").build(scene)
     pose = rig.views.poses()[0]
     return trace_paths(scene, rig, pose, settings, backend=caster), entry.name

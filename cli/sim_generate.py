@@ -10,11 +10,14 @@ import click
 
 from rimr.simulator.errors import RimrError
 
-from .common import raise_if_interrupted
+from .common import NON_NEGATIVE_INT, POSITIVE_INT, finite_float, raise_if_interrupted
 
 
 class _Progress:
-    """tqdm on stderr with rate and ETA; plain lines when stderr is not a terminal."""
+    """tqdm on stderr with rate and ETA; plain lines when stderr is not a terminal.
+
+    The rate counts from the first finished sample, so the workers' start-up (imports, scene
+    set-up) does not enter the ETA; the first line says how long the start took."""
 
     def __init__(self, total: int, desc: str):
         from tqdm import tqdm
@@ -23,14 +26,21 @@ class _Progress:
                         mininterval=1.0, disable=None if sys.stderr.isatty() else True)
         self.plain = not sys.stderr.isatty()
         self.total, self.done, self.t0, self.last = total, 0, time.monotonic(), 0.0
+        self.first: float | None = None  #: when the first sample finished
 
     def __call__(self, n: int) -> None:
         raise_if_interrupted()
         self.bar.update(n)
         self.done += n
         now = time.monotonic()
+        if self.first is None:
+            self.first, self.last = now, now
+            if self.plain:
+                click.echo(f"rimr-sim: {self.done}/{self.total} samples, first after {now - self.t0:.1f} s "
+                           "(start-up included)", err=True)
+            return
         if self.plain and (now - self.last > 10.0 or self.done == self.total):
-            rate = self.done / max(now - self.t0, 1e-9)
+            rate = (self.done - 1) / max(now - self.first, 1e-9)  # samples since the first one
             eta = (self.total - self.done) / rate if rate > 0 else float("inf")
             click.echo(f"rimr-sim: {self.done}/{self.total} samples, {rate:.2f} samples/s, "
                        f"ETA {eta:.0f} s", err=True)
@@ -45,33 +55,33 @@ class _Progress:
               help="Mesh files or folders (a folder's meshes.toml lists its meshes); repeatable.")
 @click.argument("more_meshes", nargs=-1, type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Dataset folder to write.")
-@click.option("--orientations", type=int, default=None,
+@click.option("--orientations", type=POSITIVE_INT, default=None,
               help="Poses per mesh [default: 4; 500 with --split paper].")
-@click.option("--views", type=int, default=None, help="Radar+camera views per sample [default: the rig's].")
+@click.option("--views", type=POSITIVE_INT, default=None, help="Radar+camera views per sample [default: the rig's].")
 @click.option("--rig", default="3drimr-2snap", show_default=True, help="Rig preset or TOML file.")
 @click.option("--scenario", default="cars", show_default=True, help="Scenario preset or TOML file.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--workers", type=int, default=None,
+@click.option("--seed", type=NON_NEGATIVE_INT, default=0, show_default=True)
+@click.option("--workers", type=POSITIVE_INT, default=None,
               help="Worker processes [default: the usable CPUs, at most 8].")
-@click.option("--shard-size", type=int, default=16, show_default=True,
+@click.option("--shard-size", type=POSITIVE_INT, default=16, show_default=True,
               help="Samples per shard (the unit of resume).")
 @click.option("--quality", type=click.Choice(["draft", "default", "high"]), default="default",
               show_default=True, help="Ray density and bounces.")
 @click.option("--backend", type=click.Choice(["embree", "mitsuba"]), default="embree", show_default=True,
               help="Ray-cast library of the radar tracer and the depth camera (Mitsuba: cuda on a GPU, else llvm).")
-@click.option("--num-shards", type=int, default=1, show_default=True,
+@click.option("--num-shards", type=POSITIVE_INT, default=1, show_default=True,
               help="Split the run into K parts (e.g. one per machine) ...")
-@click.option("--shard-index", type=int, default=0, show_default=True, help="... and make part I.")
+@click.option("--shard-index", type=NON_NEGATIVE_INT, default=0, show_default=True, help="... and make part I.")
 @click.option("--split", "split_preset", type=click.Choice(["paper"]), default=None,
               help="Train/test split preset: paper = 300 train + 200 test orientations per mesh.")
-@click.option("--test-fraction", type=float, default=0.2, show_default=True,
+@click.option("--test-fraction", type=finite_float(0.0, 1.0, max_open=True), default=0.2, show_default=True,
               help="Share of orientations in the test split (without --split).")
 @click.option("--cache-cubes", is_flag=True, help="Also store radar cubes (float16, about 2 MB per view).")
 @click.option("--sar-reference", is_flag=True,
               help="Also store the full-scale 3drimr-sar IF as radar_sar/* (about 3 MB per view).")
-@click.option("--gt-points", type=int, default=4096, show_default=True, help="GT surface points per sample.")
+@click.option("--gt-points", type=POSITIVE_INT, default=4096, show_default=True, help="GT surface points per sample.")
 @click.option("--category", default=None, help="Override the category of every mesh.")
-@click.option("--scale-to-m", type=float, default=None, help="Override the file-unit-to-metre scale.")
+@click.option("--scale-to-m", type=finite_float(0.0, min_open=True), default=None, help="Override the file-unit-to-metre scale.")
 @click.option("--up", default=None, help="Override the up axis of the mesh files (x, -y, ...).")
 @click.option("--forward", default=None, help="Override the forward (length) axis of the mesh files.")
 def generate_command(meshes, more_meshes, out, orientations, views, rig, scenario, seed, workers, shard_size,
@@ -97,6 +107,12 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
                           mesh_overrides={"category": category, "scale_to_m": scale_to_m, "up": up,
                                           "forward": forward}, backend=backend)
     plan = plan_run(config, out, num_shards=num_shards, shard_index=shard_index)
+    labels = set(config.split_labels())
+    for split in ("train", "test"):
+        if split not in labels:
+            click.echo(f"rimr-sim: warning: the {split} split is empty ({config.orientations} orientations, "
+                       f"{len(config.test_orientations)} of them test): training and evaluation need both; use "
+                       "more --orientations or another --test-fraction", err=True)
     n_views = config.rig.views.count
     click.echo(f"rimr-sim: {len(config.meshes)} meshes x {config.orientations} orientations x {n_views} views "
                f"= {config.num_samples} samples in {config.num_shards} shards (config {config.config_hash[:12]})",
@@ -139,17 +155,20 @@ def merge_command(parts, out) -> None:
 
 @click.command("inspect")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--quick", is_flag=True, help="Skip the sha256 of every shard.")
+@click.option("--quick", is_flag=True, help="Skip the sha256 of every shard and the scan of every value.")
 def inspect_command(dataset, quick) -> None:
     """Summarise and validate a dataset; exits non-zero on a missing or corrupt shard."""
     from rimr.dataset.preview import describe
 
-    click.echo(describe(dataset, verify="quick" if quick else "checksum"))
+    text, problem = describe(dataset, verify="quick" if quick else "checksum")
+    click.echo(text)
+    if problem is not None:
+        raise RimrError(problem)
 
 
 @click.command("preview")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--sample", "index", type=int, default=0, show_default=True, help="Sample index.")
+@click.option("--sample", "index", type=NON_NEGATIVE_INT, default=0, show_default=True, help="Sample index.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG file to write.")
 @click.option("--parts", is_flag=True,
               help="Instead: split each view's cube into single-bounce, multipath and diffraction parts "

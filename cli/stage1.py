@@ -16,6 +16,7 @@ from rimr.models.stage1_task import resize_depth
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_json, write_text
 
+from .common import NON_NEGATIVE_INT, POSITIVE_INT, finite_float
 from .stages import Inference, StageCommands, positive
 
 #: the paper's Table I (medians on its own data; HawkEye's row is the mean of its three settings)
@@ -30,18 +31,18 @@ COLUMNS = [("ranging_error_m", "ranging", "m"), ("length_error_m", "length", "m"
 
 #: inference settings of the checkpoint's [task] that predict and evaluate may change
 _TASK_OPTIONS = [
-    click.option("--min-depth-m", type=float, default=None,
+    click.option("--min-depth-m", type=finite_float(0.0), default=None,
                  help="Predicted depth below this is no surface [default: task.foreground_min_m of the checkpoint]."),
-    click.option("--flying-pixel-jump-m", type=float, default=None,
+    click.option("--flying-pixel-jump-m", type=finite_float(0.0), default=None,
                  help="Drop predicted silhouette pixels this far in front of a neighbour (0 = off) "
                       "[default: task.flying_pixel_jump_m of the checkpoint]."),
-    click.option("--workers", type=int, default=1, show_default=True, help="DataLoader worker processes."),
+    click.option("--workers", type=NON_NEGATIVE_INT, default=1, show_default=True, help="DataLoader worker processes."),
 ]
 
 
 def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None, options: dict):
     """The Stage-1 items of `data`, and the checkpoint, task and G checked against the data's rig."""
-    ds = inference.stage.open_data(data, split, None, False)
+    ds = inference.stage.open_data(data, split, None, False, verify=inference.verify)
     if len(ds) == 0:
         raise RimrError(f"{data}: no Stage-1 items in split {split or 'all'!r}")
     ckpt, task, G = inference.load(checkpoint, ds.rig, foreground_min_m=options["min_depth_m"],
@@ -166,7 +167,7 @@ COMMANDS = StageCommands(
     stage="stage1",
     predict=predict, predict_options=_TASK_OPTIONS,
     predict_help="Write predicted depth for every sample and view as a dataset in the shard format.\n\n"
-                 "The folder mirrors DATA's shards and split, with `camera/depth` replaced by predictions at "
+                 "The folder mirrors the --data folder's shards and split, with `camera/depth` replaced by predictions at "
                  "the camera's resolution, the pose, intrinsics, object and sample groups copied, and no radar "
                  "group (dataset/predictions.py).",
     evaluate=evaluate,
@@ -175,7 +176,7 @@ COMMANDS = StageCommands(
                      show_default=True, help="How the classical baseline detects peaks."),
         click.option("--tolerance", type=float, default=0.2, show_default=True,
                      help="Depth agreement [m] for a pixel to count as matched."),
-        click.option("--max-items", type=int, default=None, help="Score only the first N views."),
+        click.option("--max-items", type=POSITIVE_INT, default=None, help="Score only the first N views."),
         *_TASK_OPTIONS],
     evaluate_help="HawkEye's metrics for the model and the classical CFAR baseline, beside the paper's rows.",
 )

@@ -15,6 +15,7 @@ from rimr.models.stage2_networks import VARIANTS
 from rimr.simulator.errors import RimrError
 from rimr.simulator.files import write_json, write_text
 
+from .common import NON_NEGATIVE_INT, POSITIVE_INT
 from .stages import Inference, StageCommands
 
 #: the paper's Table II (its own data; voxel size and F-score threshold are not stated there)
@@ -59,11 +60,12 @@ def _sizes(text: str, option: str) -> tuple[float, ...]:
     return vals
 
 
-def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None):
+def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None, verify: str | None = None):
     """The checkpoint, task and G, and the Stage-2 items of `data` opened with the checkpoint's config
-    (clouds are world-frame points: no rig field enters the model, so none is checked)."""
+    (clouds are world-frame points: no rig field enters the model, so none is checked); `verify`
+    overrides the inference's (a folder verified once need not be again)."""
     ckpt, task, G = inference.load(checkpoint)
-    ds = inference.stage.open_data(data, split, task.config, False)
+    ds = inference.stage.open_data(data, split, task.config, False, verify=verify or inference.verify)
     if len(ds) == 0:
         raise RimrError(f"{data}: no samples in split {split or 'all'!r}")
     return ckpt, task, G, ds
@@ -98,8 +100,8 @@ def evaluate_clouds(inference: Inference, checkpoints: list[Path], data: Path, s
     sampling would favour outliers), so methods with different output sizes are compared at the same
     density."""
     results, coarse_scores, order, centers = {}, None, [], set()
-    for ckpt_path in checkpoints:
-        ckpt, task, G, ds = _model(inference, ckpt_path, data, split)
+    for k, ckpt_path in enumerate(checkpoints):
+        ckpt, task, G, ds = _model(inference, ckpt_path, data, split, None if k == 0 else "quick")
         centers.add(task.cfg.center)
         name = task.cfg.variant
         if name in results:
@@ -156,8 +158,6 @@ def markdown_table(results: dict) -> str:
 
 def evaluate(inference: Inference, checkpoints: list[Path], data: Path, split: str | None, folder: Path | None,
              options: dict) -> None:
-    if options["output_points"] is not None and options["output_points"] < 1:
-        raise RimrError(f"--output-points must be >= 1, got {options['output_points']}")
     results = evaluate_clouds(inference, checkpoints, data, split, _sizes(options["voxel_sizes"], "--voxel-sizes"),
                               _sizes(options["thresholds"], "--thresholds"), options["output_points"])
     table = markdown_table(results)
@@ -190,7 +190,7 @@ COMMANDS = StageCommands(
     predict=predict, predict_split="test",
     predict_options=[
         click.option("--with-input", is_flag=True, help="Also write the coarse input and the GT cloud of each sample."),
-        click.option("--figures", type=int, default=0, show_default=True,
+        click.option("--figures", type=NON_NEGATIVE_INT, default=0, show_default=True,
                      help="Also draw input | output | GT figures (3-D, front, left, top) for the first N samples."),
     ],
     predict_help="Write one PLY per sample (world frame, metres): the dense cloud G_p2p makes from the four views.",
@@ -198,7 +198,7 @@ COMMANDS = StageCommands(
     evaluate_options=[
         click.option("--voxel-sizes", default="0.05,0.1,0.2", show_default=True, help="IoU voxel edges, metres."),
         click.option("--thresholds", default="0.02,0.05,0.1", show_default=True, help="F-score thresholds, metres."),
-        click.option("--output-points", type=int, default=None,
+        click.option("--output-points", type=POSITIVE_INT, default=None,
                      help="Randomly resample every output to this many points (compare at equal density)."),
     ],
     evaluate_help="Chamfer, voxel IoU and F-score of each checkpoint and of the coarse input, beside the "
