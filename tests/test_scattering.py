@@ -306,3 +306,27 @@ def test_a_plate_behind_a_window_returns_through_it_twice():
             length = np.linalg.norm(paths.first_m, axis=1) + paths.interior_m + np.linalg.norm(paths.last_m, axis=1)
             sums.append(np.sum(paths.amplitude * np.exp(1j * k * length)))
         assert abs(db(abs(sums[1]), abs(sums[0])) - 20 * math.log10(abs(t) ** 2)) < 0.1, p
+
+
+def test_the_point_terms_of_a_triangle_are_its_integral_with_bounded_coefficients():
+    """A footprint triangle next to a boundary is written as point terms whose phases follow the
+    antenna and the frequency (`kernels._tri_terms`). At the sweep centre they sum to the exact
+    integral; no coefficient exceeds 2 A / (split^2 / 2), also with two vertices nearly in phase
+    (two huge opposite terms there cancel at one antenna only and smear a glint across the cube)."""
+    from rimr.simulator.trace import kernels
+    from rimr.simulator.trace.po import triangle_phase_integral
+    split, area = 1.5, 1.0
+    rng = np.random.default_rng(3)
+    cases = [(2.28, 0.77, 2.27), (0.0, 1.49, 1.50), (0.0, 0.74, 1.51), (0.0, 1.51, 3.02)]
+    cases += [tuple(rng.uniform(0.0, s, 3)) for s in rng.choice([1.6, 2.0, 3.0, 6.0, 20.0], 2000)]
+    for ph in cases:
+        ph = np.asarray(ph, float)
+        out = [np.empty(8, np.int64), np.empty(8, np.int8), np.empty(8, np.int64), np.empty(8, np.int64),
+               np.empty(8, np.complex128), np.zeros((8, 3)), np.zeros(8)]
+        n = kernels._tri_terms(*out, 0, 0, 1.0, np.zeros((3, 3)), np.zeros(3), ph, 0, 1, 2, area, split, 1.0)
+        kind, i, j, c = out[1][:n], out[2][:n], out[3][:n], out[4][:n]
+        at = np.where(kind == kernels.TERM_VERTEX, ph[i],
+                      np.where(kind == kernels.TERM_EDGE, 0.5 * (ph[i] + ph[j]), ph.mean()))
+        got = np.sum(c * np.exp(1j * at))
+        assert abs(got - triangle_phase_integral(area, *ph)) < 1e-9, ph
+        assert np.abs(c).max() <= 2.0 * area / (0.5 * split ** 2) + 1e-12, (ph, np.abs(c).max())

@@ -438,7 +438,7 @@ def plane_points(corner, org, dirs, L, pt, nr):
     return q, lin, ok
 
 
-#: term kinds of `footprint_terms`
+#: term kinds of `_tri_terms`
 TERM_VERTEX, TERM_EDGE, TERM_CENTROID = 0, 1, 2
 #: most sub-cells per footprint edge `subcell_terms` takes
 MAX_SUB = 8
@@ -486,8 +486,11 @@ def _tri_terms(out_t, out_kind, out_i, out_j, out_c, out_p, out_l, n, tube, scal
         n += 1
         return n
     # one close pair (p, q) and a far vertex r: g[p, q, r] = (g[q, r] - g[p, q]) / (ph_r - ph_p), with
-    # p, r the farthest pair; g[q, r] in vertex form, g[p, q] = j exp(j mean) sinc(gap / 2) at the edge
-    if g01 <= split:
+    # p, r the farthest pair; g[q, r] in vertex form, g[p, q] = j exp(j mean) sinc(gap / 2) at the edge.
+    # The close pair is the closer of the two gaps, so |ph_q - ph_r| >= split / 2 and no coefficient
+    # exceeds 2 A / (split^2 / 2) (when both gaps are under split, the other choice divides by the
+    # smaller one: terms far larger than the triangle's integral that cancel only at one frequency)
+    if g01 <= g12:
         p, q, r = v0, v1, v2
     else:
         p, q, r = v2, v1, v0
@@ -503,47 +506,6 @@ def _tri_terms(out_t, out_kind, out_i, out_j, out_c, out_p, out_l, n, tube, scal
     out_c[n] = -f * 1j * sinc(0.5 * (ph[p] - ph[q])) / den
     n += 1
     return n
-
-
-@njit(nogil=True, cache=True)
-def footprint_terms(pts, lin, ltot, scale, split, k):
-    """The phase integral of each quad footprint pts [T, 4, 3] (incident lengths lin [T, 4], total
-    two-way path lengths ltot [T, 4] at the corners) as point terms, for a phase that is linear on
-    each of the triangles (0, 1, 2) and (0, 2, 3) and exact at the corners. A footprint whose
-    corner phases all lie within `split` is one centroid term of the parallelogram form (flagged
-    -1 in the returned tube index: the caller keeps its own centroid term); the others are the
-    terms of `_tri_terms`. Returns (tube, kind, i, j, coefficient, point, lin) of every term, the
-    coefficients times scale[tube]."""
-    nt = pts.shape[0]
-    cap = 6 * nt
-    out_t = np.empty(cap, np.int64)
-    out_kind = np.empty(cap, np.int8)
-    out_i = np.empty(cap, np.int64)
-    out_j = np.empty(cap, np.int64)
-    out_c = np.empty(cap, np.complex128)
-    out_p = np.zeros((cap, 3))
-    out_l = np.zeros(cap)
-    whole = np.zeros(nt, np.bool_)
-    ph = np.empty(4)
-    n = 0
-    for i in range(nt):
-        lo = 1e300
-        hi = -1e300
-        for j in range(4):
-            ph[j] = k * (ltot[i, j] - ltot[i, 0])
-            lo = min(lo, ph[j])
-            hi = max(hi, ph[j])
-        if hi - lo <= split:
-            whole[i] = True
-            continue
-        for (a, b, c) in ((0, 1, 2), (0, 2, 3)):
-            e0, e1, e2 = pts[i, b, 0] - pts[i, a, 0], pts[i, b, 1] - pts[i, a, 1], pts[i, b, 2] - pts[i, a, 2]
-            f0, f1, f2 = pts[i, c, 0] - pts[i, a, 0], pts[i, c, 1] - pts[i, a, 1], pts[i, c, 2] - pts[i, a, 2]
-            x0, x1, x2 = e1 * f2 - e2 * f1, e2 * f0 - e0 * f2, e0 * f1 - e1 * f0
-            area = 0.5 * math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-            n = _tri_terms(out_t, out_kind, out_i, out_j, out_c, out_p, out_l, n, i, scale[i], pts[i], lin[i], ph,
-                           a, b, c, area, split, k)
-    return whole, out_t[:n], out_kind[:n], out_i[:n], out_j[:n], out_c[:n], out_p[:n], out_l[:n]
 
 
 @njit(nogil=True, cache=True)
