@@ -268,11 +268,15 @@ def test_ground_ghost_of_a_box_at_the_crease_range():
     box = SceneObject(0, "box", (box_part("body", (4.0, 1.8, 1.4), "metal", (0, 0, 0.7)),))
     st = trace_settings("default", edges=False, az_fov_deg=(-25, 25), el_fov_deg=(-30, 25))
     paths = trace_paths(Scene((box, make_ground(1000, "asphalt", (24, 24)))), RIG, pose, st)
-    two = paths.bounces == 2
-    length = np.linalg.norm(paths.first_m, axis=1) + paths.interior_m + np.linalg.norm(paths.last_m, axis=1)
-    p = np.abs(paths.amplitude) ** 2
-    ghost = (p[two] * length[two] / 2).sum() / p[two].sum()
-    assert abs(ghost - math.hypot(d, h)) < 0.05  # a dihedral's double bounce comes from its crease
+    # a dihedral's double bounce comes from its crease: the two-bounce paths' range profile peaks in
+    # the crease's range bin (a power-weighted mean of the point terms' lengths would count terms
+    # that cancel between neighbours)
+    from rimr.dataset import processing
+    from rimr.simulator.radar.signal import synthesize_if
+    cube = processing.radar_cube(synthesize_if(paths.select(paths.bounces == 2), RIG), RIG)
+    rng = processing.range_axis_m(RIG)
+    ghost = rng[np.argmax(cube.max(axis=(0, 1)))]
+    assert abs(ghost - math.hypot(d, h)) <= 0.5 * (rng[1] - rng[0]) + 1e-9
 
 
 # -- glass ----------------------------------------------------------------------------------
