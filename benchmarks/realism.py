@@ -55,6 +55,7 @@ PRESETS = ("draft", "default", "high")
 SEED = 7
 CREASE_M = 0.03
 WINDOW_M = 2.5
+PICTURE_M = 3.5  # the az-range pictures span a long pickup's front at 2.2 m (car centre at 5.15 m)
 
 
 def _cube(paths, rig) -> np.ndarray:
@@ -209,11 +210,15 @@ def _pictures(folder: Path, rows: list[dict], png: Path) -> None:
                 ax.pcolormesh(x, y, db.T, shading="nearest", cmap="magma", vmin=-40, vmax=0)
                 if name == "top":
                     r0 = next(r["range_m"] for r in rows if r["mesh"] == m and r["view"] == pick[(m, aspect)])
-                    ax.set_ylim(r0 - WINDOW_M, r0 + WINDOW_M)
+                    ax.set_ylim(r0 - PICTURE_M, r0 + PICTURE_M)
                 ax.set_title(f"{m} {aspect}: {'az-el' if name == 'front' else 'az-range'}", fontsize=8)
                 ax.tick_params(labelsize=6)
     png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=55)
+    import io
+    from PIL import Image
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=55)
+    Image.open(buf).convert("RGB").quantize(96).save(png, optimize=True)  # a palette keeps it small
     print(f"wrote {png}")
 
 
