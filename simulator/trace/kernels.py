@@ -80,26 +80,34 @@ def hits(prim, org, dirs, v0, normals):
 
 
 @njit(nogil=True, cache=True)
-def _quad(p, ci):
-    """Centroid, edge vectors u, v (mean of opposite edges), unit normal and area of the quad of
-    corner points p[ci[0..3]] (corners in cell order 00, 10, 11, 01)."""
-    a, b, c, d = ci[0], ci[1], ci[2], ci[3]
-    cen = np.empty(3)
-    u = np.empty(3)
-    v = np.empty(3)
+def _quad_into(pa, pb, pc, pd, cen, u, v, nq):
+    """Writes the centroid, edge vectors u, v (means of opposite edges) and unit normal (0 for a
+    degenerate quad) of the quad of corner points pa, pb, pc, pd (cell order 00, 10, 11, 01) into
+    cen, u, v, nq [3]; returns its area."""
     for j in range(3):
-        cen[j] = 0.25 * (p[a, j] + p[b, j] + p[c, j] + p[d, j])
-        u[j] = 0.5 * ((p[b, j] - p[a, j]) + (p[c, j] - p[d, j]))
-        v[j] = 0.5 * ((p[d, j] - p[a, j]) + (p[c, j] - p[b, j]))
+        cen[j] = 0.25 * (pa[j] + pb[j] + pc[j] + pd[j])
+        u[j] = 0.5 * ((pb[j] - pa[j]) + (pc[j] - pd[j]))
+        v[j] = 0.5 * ((pd[j] - pa[j]) + (pc[j] - pb[j]))
     x0 = u[1] * v[2] - u[2] * v[1]
     x1 = u[2] * v[0] - u[0] * v[2]
     x2 = u[0] * v[1] - u[1] * v[0]
     area = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-    nq = np.empty(3)
     if area > 0:
         nq[0], nq[1], nq[2] = x0 / area, x1 / area, x2 / area
     else:
         nq[0], nq[1], nq[2] = 0.0, 0.0, 0.0
+    return area
+
+
+@njit(nogil=True, cache=True)
+def _quad(p, ci):
+    """Centroid, edge vectors u, v, unit normal and area of the quad of corner points p[ci[0..3]]
+    (`_quad_into`)."""
+    cen = np.empty(3)
+    u = np.empty(3)
+    v = np.empty(3)
+    nq = np.empty(3)
+    area = _quad_into(p[ci[0]], p[ci[1]], p[ci[2]], p[ci[3]], cen, u, v, nq)
     return cen, u, v, nq, area
 
 
@@ -199,17 +207,7 @@ def quads(pts):
     nq = np.zeros((nt, 3))
     area = np.zeros(nt)
     for i in range(nt):
-        for j in range(3):
-            cen[i, j] = 0.25 * (pts[i, 0, j] + pts[i, 1, j] + pts[i, 2, j] + pts[i, 3, j])
-            eu[i, j] = 0.5 * ((pts[i, 1, j] - pts[i, 0, j]) + (pts[i, 2, j] - pts[i, 3, j]))
-            ev[i, j] = 0.5 * ((pts[i, 3, j] - pts[i, 0, j]) + (pts[i, 2, j] - pts[i, 1, j]))
-        x0 = eu[i, 1] * ev[i, 2] - eu[i, 2] * ev[i, 1]
-        x1 = eu[i, 2] * ev[i, 0] - eu[i, 0] * ev[i, 2]
-        x2 = eu[i, 0] * ev[i, 1] - eu[i, 1] * ev[i, 0]
-        a = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-        area[i] = a
-        if a > 0:
-            nq[i, 0], nq[i, 1], nq[i, 2] = x0 / a, x1 / a, x2 / a
+        area[i] = _quad_into(pts[i, 0], pts[i, 1], pts[i, 2], pts[i, 3], cen[i], eu[i], ev[i], nq[i])
     return cen, eu, ev, nq, area
 
 
