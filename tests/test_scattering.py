@@ -18,6 +18,7 @@ from rimr.simulator.scene.scene import Scene, SceneObject, make_ground, quad_par
 from rimr.simulator.trace.tracer import trace_paths, trace_settings
 
 import po_reference as ref
+from corners import dihedral, trihedral, world_faces
 
 RIG = load_rig("iwr6843isk")
 EYE = np.array([0.0, 0.0, 1.0])
@@ -152,33 +153,6 @@ def test_metal_sphere_returns_pi_a2(radius):
 
 
 # -- corner reflectors -------------------------------------------------------------------------------
-def trihedral(dist, a):
-    parts = (quad_part("xy", [[0, 0, 0], [a, 0, 0], [a, a, 0], [0, a, 0]], "metal"),
-             quad_part("yz", [[0, 0, 0], [0, a, 0], [0, a, a], [0, 0, a]], "metal"),
-             quad_part("zx", [[0, 0, 0], [0, 0, a], [a, 0, a], [a, 0, 0]], "metal"))
-    u, v = np.ones(3) / math.sqrt(3), np.array([-1.0, 0, 0])
-    k = np.cross(u, v)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    rot = np.eye(3) + kx + kx @ kx * ((1 - u @ v) / (k @ k))  # the symmetry axis toward the radar
-    pose = np.eye(4)
-    pose[:3, :3] = rot
-    pose[:3, 3] = [dist, 0, 1.0]
-    return SceneObject(0, "trihedral", parts, pose)
-
-
-def dihedral(dist, a):
-    h, s = a / 2, a / math.sqrt(2)  # crease vertical, faces at 45 degrees to the line of sight
-    f1 = [[0, 0, -h], [0, 0, h], [-s, s, h], [-s, s, -h]]
-    f2 = [[0, 0, -h], [0, 0, h], [-s, -s, h], [-s, -s, -h]]
-    pose = np.eye(4)
-    pose[:3, 3] = [dist, 0, 1.0]
-    return SceneObject(0, "dihedral", (quad_part("f1", f1, "metal"), quad_part("f2", f2, "metal")), pose)
-
-
-def world_faces(obj):
-    return [transform_points(obj.pose, p.vertices) for p in obj.parts]
-
-
 @pytest.mark.parametrize("edge", [0.02, 0.05, 0.1])
 def test_trihedral_far_field_rcs_and_the_size_to_the_fourth_law(edge):
     want = peak(point_targets([PointTarget(5.0, 0.0, 0.0, 12 * math.pi * edge ** 4 / LAM ** 2)], RIG))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rimr.simulator.errors import RimrError
-from rimr.simulator.geometry import look_at, transform_points
+from rimr.simulator.geometry import look_at
 from rimr.simulator.radar.paths import KIND_DIFFUSE, KIND_EDGE, KIND_PO
 from rimr.simulator.radar.rig import load_rig
 from rimr.simulator.scene.scene import Scene, SceneObject, box_part, make_ground, quad_part
@@ -52,24 +52,14 @@ def test_corner_reflector_returns_strongly_off_normal():
     """Turned 15 degrees, a square trihedral's triple bounce drops as image-theory PO says (a few
     dB: its 3 dB beamwidth is about 30 degrees) and stays far above a plate of its aperture."""
     import po_reference as ref
-    a = 0.1
-    parts = (quad_part("xy", [[0, 0, 0], [a, 0, 0], [a, a, 0], [0, a, 0]], "metal"),
-             quad_part("yz", [[0, 0, 0], [0, a, 0], [0, a, a], [0, 0, a]], "metal"),
-             quad_part("zx", [[0, 0, 0], [0, 0, a], [a, 0, a], [a, 0, 0]], "metal"))
-    u, v = np.ones(3) / math.sqrt(3), np.array([-1.0, 0, 0])
-    k = np.cross(u, v)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    rot = np.eye(3) + kx + kx @ kx * ((1 - u @ v) / (k @ k))
+    from corners import trihedral, world_faces
 
     def corner(yaw):
-        pose = np.eye(4)
-        pose[:3, :3] = _rot_z(yaw) @ rot
-        pose[:3, 3] = [4.0, 0, 1.0]
-        return SceneObject(0, "trihedral", parts, pose)
+        return trihedral(4.0, 0.1, yaw_deg=yaw)
 
     def drop(peaks):
         return 20 * math.log10(peaks[0] / peaks[1])
-    faces = [[transform_points(corner(y).pose, p.vertices) for p in parts] for y in (0.0, 15.0)]
+    faces = [world_faces(corner(y)) for y in (0.0, 15.0)]
     want = drop([ref.range_peak(ref.corner_paths(RIG, POSE, f, 3, n=300), RIG) for f in faces])
     traced = [trace_paths(Scene((corner(y),)), RIG, POSE, NARROW) for y in (0.0, 15.0)]
     got = drop([ref.range_peak(p.select(p.bounces == 3), RIG) for p in traced])
