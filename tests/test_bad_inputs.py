@@ -137,6 +137,13 @@ def flip_byte(path: Path, where: float = 0.5) -> None:
     path.write_bytes(bytes(raw))
 
 
+def users_folder(ws: Path, name: str, file: str = "keep.txt") -> Path:
+    """A folder of the user's own files, which no command may write into."""
+    (ws / name).mkdir()
+    (ws / name / file).write_text("mine")
+    return ws / name
+
+
 def mesh_folder(ws: Path, files: dict[str, bytes | str | trimesh.Trimesh | trimesh.Scene], sidecar: str = "") -> Path:
     folder = ws / "meshes"
     folder.mkdir()
@@ -246,11 +253,8 @@ def _(ws, s):
     return gen(s, ws / "a-file")
 
 
-@case("generate --out a folder of the user's files", at("mine"))
-def _(ws, s):
-    (ws / "mine").mkdir()
-    (ws / "mine" / "thesis.tex").write_text("mine")
-    return gen(s, ws / "mine")
+case("generate --out a folder of the user's files", at("mine"))(
+    lambda ws, s: gen(s, users_folder(ws, "mine", "thesis.tex")))
 
 
 @case("generate into a dataset of another configuration", at("data"))
@@ -413,11 +417,8 @@ case("preview NaN in radar/if", at("data/shard-00000.h5"))(
 case("preview --sample past the end", option("--sample"))(
     lambda ws, s: ["sim", "preview", s.data, "--sample", 99, "--out", ws / "p.png"])
 case("preview --out not a PNG", at("p.jpg"))(lambda ws, s: ["sim", "preview", s.data, "--out", ws / "p.jpg"])
-@case("merge into a folder of the user's files", at("mine"))
-def _(ws, s):
-    (ws / "mine").mkdir()
-    (ws / "mine" / "keep.txt").write_text("mine")
-    return ["sim", "merge", s.data, "--out", ws / "mine"]
+case("merge into a folder of the user's files", at("mine"))(
+    lambda ws, s: ["sim", "merge", s.data, "--out", users_folder(ws, "mine")])
 
 
 @case("merge a part whose second shard is damaged", at("data/shard-00001.h5"))
@@ -436,11 +437,8 @@ case("export-captures --sample past the end", option("--sample"))(
     lambda ws, s: ["sim", "export-captures", s.data, "--sample", 999, "--out", ws / "caps"])
 
 
-@case("export-captures into a non-empty folder", at("caps"))
-def _(ws, s):
-    (ws / "caps").mkdir()
-    (ws / "caps" / "keep.txt").write_text("mine")
-    return ["sim", "export-captures", s.data, "--out", ws / "caps"]
+case("export-captures into a non-empty folder", at("caps"))(
+    lambda ws, s: ["sim", "export-captures", s.data, "--out", users_folder(ws, "caps")])
 
 
 @case("import a truncated .bin", at("caps/sample-00000/view1.bin"))
@@ -623,12 +621,9 @@ case("evaluate stage2 --output-points 0", option("--output-points"))(
                    "--output-points", 0])
 
 
-@case("predict into a folder of the user's files", at("pred"))
-def _(ws, s):
-    (ws / "pred").mkdir()
-    (ws / "pred" / "keep.txt").write_text("mine")
-    return ["rimr", "predict", "stage2", "--checkpoint", s.run2 / "checkpoint.pt", "--data", s.stage2_data,
-            "--out", ws / "pred"]
+case("predict into a folder of the user's files", at("pred"))(
+    lambda ws, s: ["rimr", "predict", "stage2", "--checkpoint", s.run2 / "checkpoint.pt", "--data", s.stage2_data,
+                   "--out", users_folder(ws, "pred")])
 
 
 # reconstruct and reproduce -----------------------------------------------------------------------------------
