@@ -64,7 +64,7 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
     from rimr.simulator.radar.signal import thermal_noise_power_w
     from rimr.simulator.radar.targets import PointTarget, check_in_range, received_power_w
     from rimr.simulator.errors import RimrError
-    from rimr.simulator.files import atomic_folder
+    from rimr.simulator.files import atomic_output_folder
     from rimr.simulator.geometry import spherical_to_sensor
 
     targets = [PointTarget.parse(s) for s in target_specs]
@@ -85,9 +85,7 @@ def targets_command(target_specs, rig_name, out_dir, dca1000, seed, no_noise, no
         "radar/rx": rig.rx_positions_m.astype(np.float32),
         "sample/seed": np.array([seed], np.int64),
     }
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        raise RimrError(f"{out_dir}: exists and is not empty; choose another --out")
-    with atomic_folder(out_dir, replace=out_dir.exists()) as tmp:  # the whole folder or nothing
+    with atomic_output_folder(out_dir, "exists and is not empty; choose another --out") as tmp:  # all or nothing
         digest = write_shard(tmp / SHARD_NAME, arrays, {"rig": rig.to_json(), "scene": scene, "generator": generator})
         write_manifest(tmp, [{"file": SHARD_NAME, "num_samples": 1, "sha256": digest}],
                        config_hash=config_hash, split=None,

@@ -36,7 +36,7 @@ from rimr.models.device import DEVICES, choose_device
 from rimr.models.stages import Stage, check_checkpoint, config_from_dict, get_stage, load_checkpoint, load_config
 from rimr.models.trainer import Trainer
 from rimr.simulator.errors import RimrError
-from rimr.simulator.files import atomic_folder, check_folder_path, exclusive_lock
+from rimr.simulator.files import atomic_output_folder, check_folder_path, exclusive_lock
 
 from .common import POSITIVE_INT, raise_if_interrupted
 
@@ -93,9 +93,8 @@ def run_mode(out: Path, resume: bool, overwrite: bool) -> str:
 
 def output_folder(out: Path, overwrite: bool):
     """The temporary folder that becomes `out` when the command succeeds (predict, evaluate)."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise RimrError(f"{out}: exists and is not empty; use --overwrite to replace it or choose another --out")
-    return atomic_folder(out, replace=out.exists())
+    return atomic_output_folder(out, "exists and is not empty; use --overwrite to replace it or choose another "
+                                "--out", overwrite=overwrite)
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ from rimr.simulator.errors import RimrError
 from rimr.simulator.geometry import look_at
 from rimr.simulator.provenance import generator
 from rimr.simulator.radar.rig import Rig, load_rig
-from rimr.simulator.files import atomic_folder, read_toml, sha256_file
+from rimr.simulator.files import atomic_output_folder, read_toml, sha256_file
 
 from .shards import open_dataset, write_manifest, write_shard
 
@@ -103,8 +103,7 @@ def import_captures(folder: str | Path, out: str | Path, *, overwrite: bool = Fa
     samples = index.get("sample")
     if not isinstance(samples, list) or not samples:
         raise RimrError(f"{index_path}: no [[sample]] entries")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise RimrError(f"{out}: output folder exists and is not empty (use --overwrite)")
+    writer = atomic_output_folder(out, "output folder exists and is not empty (use --overwrite)", overwrite=overwrite)
     png_scale = float(index.get("depth_png_scale_m", DEFAULT_PNG_SCALE_M))
     fallback_rig: Rig | None = None
     if "rig" in index:
@@ -180,7 +179,7 @@ def import_captures(folder: str | Path, out: str | Path, *, overwrite: bool = Fa
     attrs = {"rig": rig.to_json(), "scene": json.dumps({"scenario": "real-captures"}),
              "generator": json.dumps(generator(config_hash, tool="rimr-sim import-captures", **source),
                                      sort_keys=True)}
-    with atomic_folder(out, replace=out.exists()) as tmp:  # a non-empty one was refused above
+    with writer as tmp:
         digest = write_shard(tmp / "shard-00000.h5", arrays, attrs)
         write_manifest(tmp, [{"file": "shard-00000.h5", "num_samples": len(samples), "sha256": digest}],
                        config_hash=config_hash, split=[str(s.get("split", "test")) for s in samples],
@@ -193,15 +192,14 @@ def export_captures(dataset: str | Path, out: str | Path, samples: list[int] | N
     """Write samples of a dataset as a capture folder: what a real four-view rig would record."""
     ds = open_dataset(dataset)
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise RimrError(f"{out}: output folder exists and is not empty")
+    folder = atomic_output_folder(out, "output folder exists and is not empty")
     if depth_format not in ("png", "npy"):
         raise RimrError(f"depth format must be png or npy, got {depth_format!r}")
     samples = list(range(len(ds))) if samples is None else samples
     for i in samples:
         if not 0 <= i < len(ds):
             raise RimrError(f"{dataset}: --sample {i} out of range 0..{len(ds) - 1}")
-    with atomic_folder(out, replace=out.exists()) as tmp:
+    with folder as tmp:
         _export(ds, tmp, samples, depth_format, Path(dataset))
     return out
 

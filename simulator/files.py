@@ -105,6 +105,15 @@ def atomic_folder(path: str | Path, *, replace: bool = False) -> Iterator[Path]:
         raise
 
 
+def atomic_output_folder(path: str | Path, refusal: str, *, overwrite: bool = False):
+    """`atomic_folder` for a command's output folder: a file or a non-empty folder at `path` is
+    refused at once (RimrError "path: refusal") unless `overwrite`; an empty one is replaced."""
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())) and not overwrite:
+        raise RimrError(f"{path}: {refusal}")
+    return atomic_folder(path, replace=path.exists())
+
+
 def check_folder_path(path: str | Path, what: str = "folder") -> None:
     """Refuse a path that cannot be (or become) a folder: it is a file, or a parent of it is (a
     RimrError naming both, instead of NotADirectoryError from deep inside a writer)."""
