@@ -68,8 +68,6 @@ def car_files(count: int, seed: int, types: list[str], command: str) -> dict[str
     `make_car(types[i % len(types)], seed=[seed, i])`; named by type when each type appears once."""
     from rimr.simulator.scene.cars import DEFAULT_MATERIAL, PART_MATERIALS, glb_bytes, make_car
 
-    if seed < 0:
-        raise RimrError(f"--seed must be >= 0, got {seed}")
     files, entries, notes = {}, {}, {}
     for i in range(count):
         car_type = types[i % len(types)]

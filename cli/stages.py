@@ -85,10 +85,15 @@ def run_mode(out: Path, resume: bool, overwrite: bool) -> str:
         return "resume"
     if resume:
         click.echo(f"rimr: {out / CHECKPOINT} not found, starting afresh", err=True)
-    for name in present:
-        path = out / name
-        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    _remove_run_files(out)
     return "fresh"
+
+
+def _remove_run_files(out: Path) -> None:
+    """Delete the files and folders of a run (RUN_FILES) that `out` holds."""
+    for name in RUN_FILES:
+        path = out / name
+        shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
 
 
 def output_folder(out: Path, overwrite: bool):
@@ -187,9 +192,7 @@ def train_command(spec: StageCommands) -> click.Command:
                     train(data, out, fresh, config_name, overrides, max_steps, split, no_verify, options)
                 except BaseException:
                     if fresh and not (out / CHECKPOINT).exists() and _holds_lock():  # nothing to resume
-                        for name in RUN_FILES:
-                            path = out / name
-                            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+                        _remove_run_files(out)
                     raise
         finally:
             if created and out.is_dir() and not any(out.iterdir()):
@@ -289,7 +292,7 @@ def evaluate_command(spec: StageCommands) -> click.Command:
 
     def run(checkpoints, data, out, split, batch_size, device, overwrite, no_verify, more_checkpoints=(),
             **options) -> None:
-        paths = list(checkpoints) + list(more_checkpoints)
+        paths = [*checkpoints, *more_checkpoints] if spec.evaluate_many else [checkpoints]
         _check_inputs(paths)
         inference = Inference(stage, choose_device(device), batch_size, VERIFY[no_verify])
         split = None if split == "all" else split
@@ -309,9 +312,5 @@ def evaluate_command(spec: StageCommands) -> click.Command:
                click.option("--split", default="test", show_default=True, help="Split to score (train, test, all).")]
     if spec.evaluate_many:
         options.append(click.argument("more_checkpoints", nargs=-1, type=click.Path(path_type=Path)))
-    def one(checkpoints, **kwargs) -> None:
-        run((checkpoints,), **kwargs)
-
-    command = run if spec.evaluate_many else functools.wraps(run)(one)
     return click.command(stage.name, help=spec.evaluate_help)(
-        _with(options + _inference_options(16 if spec.evaluate_many else 8) + spec.evaluate_options, command))
+        _with(options + _inference_options(16 if spec.evaluate_many else 8) + spec.evaluate_options, run))

@@ -37,9 +37,14 @@ def part_if(paths: PathSet, rig: Rig, nthreads: int | None = None) -> dict[str, 
     return out
 
 
+def part_cubes(paths: PathSet, rig: Rig, nthreads: int | None = None) -> dict[str, np.ndarray]:
+    """{"total" and each part: radar cube, float64} of `part_if`."""
+    return {k: processing.radar_cube(x, rig).astype(np.float64) for k, x in part_if(paths, rig, nthreads).items()}
+
+
 def energy_shares(paths: PathSet, rig: Rig, nthreads: int | None = None) -> dict[str, float]:
     """Share of the total cube energy (sum of squared cell magnitudes) that each part's cube holds
     alone; the shares need not sum to 1 (parts interfere within the total), each is in [0, inf)."""
-    cubes = {k: processing.radar_cube(x, rig).astype(np.float64) for k, x in part_if(paths, rig, nthreads).items()}
+    cubes = part_cubes(paths, rig, nthreads)
     total = float(np.sum(cubes["total"] ** 2))
     return {name: float(np.sum(cubes[name] ** 2)) / total if total > 0 else 0.0 for name in PARTS}

@@ -254,7 +254,7 @@ def preview_parts(root: str | Path, index: int, out: str | Path, meshes: list[st
     scale per view, relative to the total's peak."""
     from .generate.config import config_from_manifest
     from .generate.sample import trace_sample
-    from .parts import PARTS, diffuse_mask, part_if
+    from .parts import PARTS, diffuse_mask, part_cubes
 
     root = Path(root)
     manifest = read_manifest(root)
@@ -274,7 +274,7 @@ def preview_parts(root: str | Path, index: int, out: str | Path, meshes: list[st
     fig.suptitle(f"{root.name} sample {index}: {cfg.meshes[m].name}, orientation {o}, quality {cfg.quality}"
                  " - cube split by scattering (noise-free, dB re the total's peak per view)", fontsize=13)
     for v, paths in enumerate(views):
-        cubes = {k: processing.radar_cube(x, rig).astype(np.float64) for k, x in part_if(paths, rig).items()}
+        cubes = part_cubes(paths, rig)
         peak = max(float(cubes["total"].max()), 1e-30)
         energy = float(np.sum(cubes["total"] ** 2)) or 1.0
         dif = float(np.sum(np.abs(paths.amplitude[diffuse_mask(paths)]) ** 2) /
