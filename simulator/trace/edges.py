@@ -112,12 +112,10 @@ def _extract(soup) -> EdgeSet:
     consistent = ei[e_a] == ej[e_b]
     na, nb = normals[fa], normals[fb]
     turn = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", na, nb), -1.0, 1.0)))
-    mid = 0.5 * (t[fa, 0] + 0.0)  # placeholder, replaced below
-    ca, cb = t[fa].mean(axis=1), t[fb].mean(axis=1)
+    cb = t[fb].mean(axis=1)
     pa = t.reshape(-1, 3)[3 * fa]  # a vertex of face a
     convex = np.einsum("ij,ij->i", cb - pa, na) < 0  # face b lies behind face a's plane
     sel = consistent & convex & (turn > SHARP_DEG)
-    del mid, ca
     if sel.any():
         out.append(_edges(t, fa[sel], ei[e_a][sel], ej[e_a][sel], vid, normals, turn[sel], keep, soup))
     parts = [o for o in out if o is not None]
@@ -131,14 +129,12 @@ def _edges(t, faces, vi, vj, vid, normals, turn, keep, soup) -> EdgeSet | None:
     """Edges (vertex ids vi -> vj of the faces `faces`) as an EdgeSet with face 0 = that face."""
     if not len(faces):
         return None
-    pos = {}
     flat_v = vid.reshape(-1)
     flat_p = t.reshape(-1, 3)
     # a position for every vertex id
     uniq, at = np.unique(flat_v, return_index=True)
     table = np.empty((int(uniq.max()) + 1, 3))
     table[uniq] = flat_p[at]
-    del pos
     a, b = table[vi], table[vj]
     axis = b - a
     length = np.linalg.norm(axis, axis=1)

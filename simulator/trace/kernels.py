@@ -191,27 +191,6 @@ def surface_coefficients(cos_i, m, eps, thickness, rms, k):
 
 
 @njit(nogil=True, cache=True)
-def _unit(x0, x1, x2):
-    m = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-    return x0 / m, x1 / m, x2 / m
-
-
-@njit(nogil=True, cache=True)
-def quads(pts):
-    """Centroid [T, 3], edge vectors u, v [T, 3] (means of opposite edges), unit normal [T, 3] and
-    area [T] of the quads pts [T, 4, 3] (corners in cell order 00, 10, 11, 01)."""
-    nt = pts.shape[0]
-    cen = np.zeros((nt, 3))
-    eu = np.zeros((nt, 3))
-    ev = np.zeros((nt, 3))
-    nq = np.zeros((nt, 3))
-    area = np.zeros(nt)
-    for i in range(nt):
-        area[i] = _quad_into(pts[i, 0], pts[i, 1], pts[i, 2], pts[i, 3], cen[i], eu[i], ev[i], nq[i])
-    return cen, eu, ev, nq, area
-
-
-@njit(nogil=True, cache=True)
 def _radiate(c0, c1, c2, n0, n1, n2, k0, k1, k2, e0, e1, e2, integral, lit, a_full, p_tube, m, ob, lo, eye, eps,
              thickness, rms, k, speckle_seed, cell_inv, diffuse_on):
     """PO and diffuse radiated vectors of a lit planar footprint (see `tube_fields`): centroid c,
@@ -268,53 +247,33 @@ def _reference_length(verts, lin, nv, c0, c1, c2, src):
 
 
 @njit(nogil=True, cache=True)
-def tube_fields(pts, lin, kin, jin, nq, fraction, mat, obj, loc, p_tube, src, eye, eps, thickness, rms, k,
+def tube_fields(cen, area, kin, jin, nq, fraction, mat, obj, loc, p_tube, eye, eps, thickness, rms, k,
                 speckle_seed, cell_inv, diffuse_on):
     """Radiated amplitude vectors toward the radar of T quad footprints.
 
-    Footprint i is the planar quad pts[i] (corners in cell order 00, 10, 11, 01) with unit normal
-    nq[i] facing the incoming wave, lit by a tube of power p_tube[i] [W] arriving along kin[i] with
-    the mean field vector jin[i] (relative to the launch field; carries every earlier interaction),
-    incident path lengths lin[i] at the corners and image source src[i]; `fraction` of it is lit.
-    Returns, per footprint, its centroid and:
+    Footprint i is the planar quad of centroid cen[i] and area area[i] (`classify_tubes`) with unit
+    normal nq[i] facing the incoming wave, lit by a tube of power p_tube[i] [W] arriving along
+    kin[i] with the mean field vector jin[i] (relative to the launch field; carries every earlier
+    interaction); `fraction` of it is lit. Returns, per footprint:
     - F_po = sqrt(P / A_perp) s for a phase integral equal to the lit area: s = sqrt(4 pi)
       (-j k / 4 pi) V I is the footprint's RCS amplitude vector (`po.po_radiation`, with the
-      coherent roughness factor on the reflection); the integral of a parallelogram with a linear
-      phase is the area times sinc(a) sinc(b), a and b (returned) half the two-way phase changes
-      (IF sign) across its edge vectors u and v;
+      coherent roughness factor on the reflection); the phase integral itself is the caller's
+      (`subcell_terms`);
     - F_d = sqrt(4 P_d cos_s) e_d exp(j phi): a Lambertian part of power P_d = P |E_r|^2 (1 - rho^2),
       polarised as the reflected wave (made transverse), with the hashed speckle phase phi;
-    the received amplitude of either is (e_rx . F) sqrt(G_r) lambda / (4 pi R_out);
-    - the incident path length at the centroid (`_reference_length`), and the curvature phase (IF
-      sign): the mean over the footprint of the path's quadratic part, a third of the corners'.
+    the received amplitude of either is (e_rx . F) sqrt(G_r) lambda / (4 pi R_out).
     Rows are independent (thread-safe, order-preserving)."""
-    nt = pts.shape[0]
-    cen, eu, ev, _, area = quads(pts)
+    nt = cen.shape[0]
     f_po = np.zeros((nt, 3), np.complex128)
     f_d = np.zeros((nt, 3), np.complex128)
-    lin_c = np.zeros(nt)
-    curv = np.zeros(nt)
-    half_u = np.zeros(nt)
-    half_v = np.zeros(nt)
-    ltot = np.empty(4)
     for i in range(nt):
-        c0, c1, c2 = cen[i, 0], cen[i, 1], cen[i, 2]
-        for j in range(4):
-            q0, q1, q2 = pts[i, j, 0] - eye[0], pts[i, j, 1] - eye[1], pts[i, j, 2] - eye[2]
-            ltot[j] = lin[i, j] + math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        lc = _reference_length(pts[i], lin[i], 4, c0, c1, c2, src[i])
-        w0, w1, w2 = eye[0] - c0, eye[1] - c1, eye[2] - c2
-        lin_c[i] = lc
-        curv[i] = k * (0.25 * (ltot[0] + ltot[1] + ltot[2] + ltot[3]) - (lc + math.sqrt(w0 * w0 + w1 * w1 + w2 * w2))) / 3.0
-        half_u[i] = k * 0.25 * ((ltot[1] - ltot[0]) + (ltot[2] - ltot[3]))
-        half_v[i] = k * 0.25 * ((ltot[3] - ltot[0]) + (ltot[2] - ltot[1]))
         lit = area[i] * fraction[i]
-        fp, fd = _radiate(c0, c1, c2, nq[i, 0], nq[i, 1], nq[i, 2], kin[i, 0], kin[i, 1], kin[i, 2], jin[i, 0],
-                          jin[i, 1], jin[i, 2], complex(lit), lit, area[i], p_tube[i], mat[i],
+        fp, fd = _radiate(cen[i, 0], cen[i, 1], cen[i, 2], nq[i, 0], nq[i, 1], nq[i, 2], kin[i, 0], kin[i, 1],
+                          kin[i, 2], jin[i, 0], jin[i, 1], jin[i, 2], complex(lit), lit, area[i], p_tube[i], mat[i],
                           obj[i], loc[i], eye, eps, thickness, rms, k, speckle_seed, cell_inv, diffuse_on)
         f_po[i] = fp
         f_d[i] = fd
-    return cen, f_po, f_d, lin_c, curv, half_u, half_v
+    return f_po, f_d
 
 
 @njit(nogil=True, cache=True)
@@ -798,3 +757,22 @@ def polygon_areas(pts, nvert):
             x0, x1, x2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
             out[i] += 0.5 * math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     return out
+
+
+@njit(nogil=True, cache=True)
+def _transmit_rows(v, idx, w, nrm, t_te, t_tm, r):
+    i = idx[r]
+    x0, x1, x2 = apply_te_tm(v[i, 0], v[i, 1], v[i, 2], w[i, 0], w[i, 1], w[i, 2], nrm[r, 0], nrm[r, 1], nrm[r, 2],
+                             t_te, t_tm, w[i, 0], w[i, 1], w[i, 2])
+    v[i, 0], v[i, 1], v[i, 2] = x0, x1, x2
+
+
+@njit(nogil=True, cache=True)
+def transmit_slabs(va, vb, idx, cos_i, mat, nrm, w, eps, thickness, rms, k):
+    """Multiply the field vectors va[i], vb[i] ([N, 3] complex, in place) of rows i = idx[r] by the
+    TE / TM transmission of the slab of material mat[r] that they cross along w[i] (unit normal
+    nrm[r] facing them, incidence cosine cos_i[r])."""
+    for r in range(len(idx)):
+        _, _, _, t_te, t_tm = surface_coefficients(cos_i[r], mat[r], eps, thickness, rms, k)
+        _transmit_rows(va, idx, w, nrm, t_te, t_tm, r)
+        _transmit_rows(vb, idx, w, nrm, t_te, t_tm, r)

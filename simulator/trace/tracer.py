@@ -352,12 +352,8 @@ def _glass_return(view: _View, cen: np.ndarray, vecs: list[np.ndarray]) -> None:
         dn = np.einsum("ij,ij->i", w[idx], nrm)
         t = np.einsum("ij,ij->i", tab.v0[tri] - org[idx], nrm) / np.where(dn == 0, 1.0, dn)
         nrm = np.where((dn > 0)[:, None], -nrm, nrm)
-        for r, i in enumerate(idx):
-            cos_i = abs(dn[r])
-            _, _, _, t_te, t_tm = kern.surface_coefficients(cos_i, tab.mat[tri[r]], tab.eps, tab.thickness, tab.rms,
-                                                            view.k)
-            for v in vecs:
-                v[i] = np.array(kern.apply_te_tm(*v[i], *w[i], *nrm[r], t_te, t_tm, *w[i]))
+        kern.transmit_slabs(vecs[0], vecs[1], idx, np.abs(dn), tab.mat[tri], np.ascontiguousarray(nrm), w,
+                            tab.eps, tab.thickness, tab.rms, view.k)
         org[idx] = org[idx] + (t + off)[:, None] * w[idx]
         left[idx] = left[idx] - t - off
         live = idx
@@ -463,17 +459,16 @@ INNER_SPREAD_RAD = 4.0 * math.pi
 MAX_SUBCELLS = 4
 
 
-def _quad_terms(view: _View, em: _Emitter, cell, b, cen, f_po, f_d, pts, lin4, first4, src, obj, local, nv,
-                omega, slab, inner=None, nrm4=None, nq=None) -> None:
-    """Point terms of quad footprints: F_po projected and conjugated (IF sign) times the footprint's
-    phase integral (`kernels.subcell_terms`: sub-cells that follow the path's curvature; one
-    centroid term for a small phase spread, else vertex and edge terms whose phases follow the
-    frequency, and which cancel between neighbours inside a surface), and the diffuse part at the
-    centroid."""
+def _quad_terms(view: _View, em: _Emitter, cell, b, cen, f_po, f_d, pts, lin4, ltot, spread, area, first4, src, obj,
+                local, nv, omega, slab, inner=None, nrm4=None, nq=None) -> None:
+    """Point terms of quad footprints (corners pts [T, 4, 3], incident lengths lin4 and two-way
+    lengths ltot [T, 4], their phase spread [T] and area [T]): F_po projected and conjugated (IF
+    sign) times the footprint's phase integral (`kernels.subcell_terms`: sub-cells that follow the
+    path's curvature; one centroid term for a small phase spread, else vertex and edge terms whose
+    phases follow the frequency, and which cancel between neighbours inside a surface), and the
+    diffuse part at the centroid."""
     a_unit, a_d = _amplitudes(view, cen, f_po, f_d, np.zeros(len(cen)))
-    _, _, _, _, area = kern.quads(pts)
     scale = np.where(area > 0, a_unit / np.where(area > 0, area, 1.0), 0.0)
-    ltot = lin4 + np.linalg.norm(pts - view.eye, axis=2)
     off = (lin4 - np.linalg.norm(pts - src[:, None, :], axis=2)).mean(axis=1)
     ltot_c = np.linalg.norm(cen - src, axis=1) + off + np.linalg.norm(cen - view.eye, axis=1)
     if nq is None:
@@ -487,7 +482,6 @@ def _quad_terms(view: _View, em: _Emitter, cell, b, cen, f_po, f_d, pts, lin4, f
     k_in /= np.linalg.norm(k_in, axis=1, keepdims=True)
     lift = np.abs(0.25 * (ba + bb)) * np.abs(np.einsum("ij,ij->i", nq, w_out - k_in))
     quad = view.k * (np.abs(ltot.mean(axis=1) - ltot_c) + lift)
-    spread = view.k * (ltot.max(axis=1) - ltot.min(axis=1))
     # sub-cells follow the path's and the surface's curvature where they matter: away from any
     # stationary point (a large spread) a flat footprint's terms nearly cancel its neighbours'
     flat = view.k * lift < QUADRATIC_RAD
@@ -601,20 +595,22 @@ def _trace_level(view: _View, band: Band, level: int, cells: np.ndarray) -> tupl
             jin = field[r4].mean(axis=1)
             c0 = r4[:, 0]
             lead_tri = tri[c0]
-            cen_s, f_po, f_d, lin_c, curv, hu, hv = kern.tube_fields(
-                pts, lin4, kin, jin, nq[sel], np.ones(len(sel)), tab.mat[lead_tri], tab.obj[lead_tri],
-                tab.local[lead_tri], p_cell[tubes.cell[sel]], tubes.src[sel], view.eye, tab.eps, tab.thickness,
+            cen_s, area_s = cen[sel], area[sel]
+            f_po, f_d = kern.tube_fields(
+                cen_s, area_s, kin, jin, nq[sel], np.ones(len(sel)), tab.mat[lead_tri], tab.obj[lead_tri],
+                tab.local[lead_tri], p_cell[tubes.cell[sel]], view.eye, tab.eps, tab.thickness,
                 tab.rms, view.k, view.speckle_seed, 1.0 / st.speckle_cell_m, st.diffuse)
             _glass_back(view, ret[c0], cen_s, f_po, f_d)
             # corner rays inside a plane region whose four tubes all take the vertex form there
             ltot4 = lin4 + np.linalg.norm(pts - view.eye, axis=2)
-            vform = view.k * (ltot4.max(axis=1) - ltot4.min(axis=1)) > INNER_SPREAD_RAD
+            spread = view.k * (ltot4.max(axis=1) - ltot4.min(axis=1))
+            vform = spread > INNER_SPREAD_RAD
             n_all = np.bincount(ridx[ridx >= 0], minlength=len(key))
             r_vf = r4[vform].ravel()
             n_vf = np.bincount(r_vf, minlength=len(key))
             nsum = np.stack([np.bincount(r_vf, np.repeat(nq[sel][vform][:, x], 4), len(key)) for x in range(3)], 1)
             inner = (n_all == 4) & (n_vf == 4) & (np.linalg.norm(nsum, axis=1) > 4.0 - 1e-9)
-            _quad_terms(view, em, tubes.cell[sel], b, cen_s, f_po, f_d, pts, lin4,
+            _quad_terms(view, em, tubes.cell[sel], b, cen_s, f_po, f_d, pts, lin4, ltot4, spread, area_s,
                         first_hit[r4], tubes.src[sel], tab.obj[lead_tri], tab.local[lead_tri], tubes.nv[sel],
                         omega[tubes.cell[sel]], slab_t[sel], inner[r4], nrm[r4], nq[sel])
         # polygon tubes: the boundary tubes of the finest size, and those carried on from earlier bounces
@@ -889,8 +885,7 @@ _POLY_FIELDS = ("cell", "code", "src", "nv", "nvert", "g", "org", "dirs", "lengt
 
 
 def _take_polys(p: _Polys, idx) -> _Polys:
-    return _Polys(*(getattr(p, f)[idx] for f in ("cell", "code", "src", "nv", "nvert", "g", "org", "dirs", "length",
-                                                  "field", "first")))
+    return _Polys(*(getattr(p, f)[idx] for f in _POLY_FIELDS))
 
 
 def _shoelace(g: np.ndarray, nvert: np.ndarray, origin: np.ndarray) -> np.ndarray:
