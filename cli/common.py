@@ -139,6 +139,19 @@ def finite_float(low: float | None = None, high: float | None = None, *, min_ope
     return Number(float, low, high, min_open, max_open)
 
 
+def mesh_override_options(command):
+    """--category, --scale-to-m, --up and --forward: what a command may override in every mesh's
+    sidecar import settings (generate, meshes)."""
+    for option in reversed((
+            click.option("--category", default=None, help="Override the category of every mesh."),
+            click.option("--scale-to-m", type=finite_float(0.0, min_open=True), default=None,
+                         help="Override the file-unit-to-metre scale."),
+            click.option("--up", default=None, help="Override the up axis of the mesh files (x, -y, ...)."),
+            click.option("--forward", default=None, help="Override the forward (length) axis of the mesh files."))):
+        command = option(command)
+    return command
+
+
 class LazyGroup(click.Group):
     """A click group whose subcommands are imported when they are used, so `--help` and the other
     commands do not pay for torch. `lazy` maps a subcommand name to "module:attribute" (a command) or

@@ -10,7 +10,7 @@ import click
 
 from rimr.simulator.errors import RimrError
 
-from .common import NON_NEGATIVE_INT, POSITIVE_INT, finite_float, raise_if_interrupted
+from .common import NON_NEGATIVE_INT, POSITIVE_INT, finite_float, mesh_override_options, raise_if_interrupted
 
 
 class _Progress:
@@ -80,10 +80,7 @@ class _Progress:
 @click.option("--sar-reference", is_flag=True,
               help="Also store the full-scale 3drimr-sar IF as radar_sar/* (about 3 MB per view).")
 @click.option("--gt-points", type=POSITIVE_INT, default=4096, show_default=True, help="GT surface points per sample.")
-@click.option("--category", default=None, help="Override the category of every mesh.")
-@click.option("--scale-to-m", type=finite_float(0.0, min_open=True), default=None, help="Override the file-unit-to-metre scale.")
-@click.option("--up", default=None, help="Override the up axis of the mesh files (x, -y, ...).")
-@click.option("--forward", default=None, help="Override the forward (length) axis of the mesh files.")
+@mesh_override_options
 def generate_command(meshes, more_meshes, out, orientations, views, rig, scenario, seed, workers, shard_size,
                      quality, backend, num_shards, shard_index, split_preset, test_fraction, cache_cubes, sar_reference,
                      gt_points, category, scale_to_m, up, forward) -> None:

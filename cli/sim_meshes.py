@@ -14,7 +14,7 @@ import numpy as np
 
 from rimr.simulator.errors import RimrError
 
-from .common import finite_float
+from .common import mesh_override_options
 
 #: GT candidates drawn to measure a mesh's outer-surface share
 _SHARE_SAMPLES = 4000
@@ -78,11 +78,7 @@ def mesh_report(path: Path, scenario, overrides: dict) -> tuple[list[str], list[
 @click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--scenario", default="cars", show_default=True,
               help="Scenario whose part rules name the materials the sidecar leaves open.")
-@click.option("--category", default=None, help="Override the category of every mesh.")
-@click.option("--scale-to-m", type=finite_float(0.0, min_open=True), default=None,
-              help="Override the file-unit-to-metre scale.")
-@click.option("--up", default=None, help="Override the up axis of the mesh files (x, -y, ...).")
-@click.option("--forward", default=None, help="Override the forward (length) axis of the mesh files.")
+@mesh_override_options
 def meshes_command(paths, scenario, category, scale_to_m, up, forward) -> None:
     """Check mesh files or folders before generating: size, axes, parts, materials, ground truth.
 

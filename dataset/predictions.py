@@ -14,7 +14,7 @@ from typing import Any, Callable
 import h5py
 import numpy as np
 
-from .shards import ShardDataset, read_manifest, write_manifest, write_shard
+from .shards import ShardDataset, write_manifest, write_shard
 
 
 def _copied_arrays(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -40,7 +40,7 @@ def write_depth_predictions(source: ShardDataset, out: Path, depth_of_shard: Cal
 
     depth_of_shard(s): float32 [S, V, H, W] predicted depth of every sample and view of shard s.
     note: what made the predictions (checkpoint, step, ...), stored in the shards and the manifest."""
-    manifest = read_manifest(source.root)
+    manifest = source.manifest
     entries = []
     for s, path in enumerate(source.shard_files):
         arrays, attrs = _copied_arrays(path)
