@@ -75,7 +75,9 @@ class ReproducePlan:
     #: meshes no training set holds (relative to the repository root or the current folder), evaluated
     #: beside the test split; "" = none. A folder that is absent skips those rows with a note.
     unseen_meshes: str = ""
-    unseen_orientations: int = 4  #: orientations per unseen mesh
+    unseen_orientations: int = 4  #: orientations per unseen mesh, spread evenly over the turn
+    #: how the dataset's orientations become yaws (`rimr-sim generate --yaws`): "spread" or "random"
+    yaws: str = "spread"
     #: the split Stage 1 and Stage 2 train on: "train", or "fit" (train less the validation split
     #: carved out of it, which then gives the learning curves)
     train_split: str = "train"
@@ -90,6 +92,8 @@ class ReproducePlan:
             raise RimrError("variants: name at least one Stage-2 variant")
         if self.train_split not in ("train", "fit"):
             raise RimrError(f"train_split: 'train' or 'fit', got {self.train_split!r}")
+        if self.yaws not in ("spread", "random"):
+            raise RimrError(f"yaws: 'spread' or 'random', got {self.yaws!r}")
         if self.procedural_cars < 0 or self.unseen_orientations < 1:
             raise RimrError("procedural_cars must be >= 0 and unseen_orientations >= 1")
 
@@ -244,13 +248,17 @@ def _generate(plan: ReproducePlan, meshes: Path, dest: Path, seed: int, workers:
     from rimr.dataset.generate import build_config
     orientations = plan.unseen_orientations if unseen else plan.orientations
     split, fraction = (None, 0.0) if unseen else (plan.split, plan.test_fraction)
+    # the unseen meshes keep an even grid of yaws (axis-aligned and diagonal aspects alike)
+    yaws = "spread" if unseen else plan.yaws
     # every mesh is loaded and checked here, before the first file is written
     config = build_config([meshes], orientations=orientations, rig=plan.rig, scenario=plan.scenario, seed=seed,
-                          quality=plan.quality, split=split, test_fraction=fraction)
+                          quality=plan.quality, split=split, test_fraction=fraction, yaws=yaws)
     args = ["generate", "--meshes", str(meshes), "--out", str(dest), "--orientations", str(orientations),
             "--quality", plan.quality, "--rig", plan.rig, "--scenario", plan.scenario, "--seed", str(seed),
             "--workers", str(workers)]
     args += ["--split", split] if split else ["--test-fraction", "0" if unseen else str(fraction)]
+    if yaws != "spread":  # the default: the other plans' arguments (and step hashes) stay as they were
+        args += ["--yaws", yaws]
     return config, args
 
 

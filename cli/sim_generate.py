@@ -69,6 +69,9 @@ class _Progress:
               show_default=True, help="Ray density and bounces.")
 @click.option("--backend", type=click.Choice(["embree", "mitsuba"]), default="embree", show_default=True,
               help="Ray-cast library of the radar tracer and the depth camera (Mitsuba: cuda on a GPU, else llvm).")
+@click.option("--yaws", type=click.Choice(["spread", "random"]), default="spread", show_default=True,
+              help="Orientation yaws: spread = the same evenly spread yaws for every mesh; random = each "
+                   "sample's own seeded yaw, so many meshes with few orientations each fill the turn.")
 @click.option("--num-shards", type=POSITIVE_INT, default=1, show_default=True,
               help="Split the run into K parts (e.g. one per machine) ...")
 @click.option("--shard-index", type=NON_NEGATIVE_INT, default=0, show_default=True, help="... and make part I.")
@@ -82,7 +85,7 @@ class _Progress:
 @click.option("--gt-points", type=POSITIVE_INT, default=4096, show_default=True, help="GT surface points per sample.")
 @mesh_override_options
 def generate_command(meshes, more_meshes, out, orientations, views, rig, scenario, seed, workers, shard_size,
-                     quality, backend, num_shards, shard_index, split_preset, test_fraction, cache_cubes, sar_reference,
+                     quality, backend, yaws, num_shards, shard_index, split_preset, test_fraction, cache_cubes, sar_reference,
                      gt_points, category, scale_to_m, up, forward) -> None:
     """Simulate a dataset: radar IF, depth images and GT clouds for every mesh and orientation.
 
@@ -102,7 +105,7 @@ def generate_command(meshes, more_meshes, out, orientations, views, rig, scenari
                           test_fraction=None if split_preset else test_fraction, cache_cubes=cache_cubes,
                           sar_reference=sar_reference, gt_points=gt_points,
                           mesh_overrides={"category": category, "scale_to_m": scale_to_m, "up": up,
-                                          "forward": forward}, backend=backend)
+                                          "forward": forward}, backend=backend, yaws=yaws)
     plan = plan_run(config, out, num_shards=num_shards, shard_index=shard_index)
     labels = set(config.split_labels())
     for split in ("train", "test"):

@@ -65,7 +65,7 @@ def describe(root: str | Path, verify: str = "checksum") -> tuple[str, str | Non
     if config.get("meshes"):
         meshes = ", ".join(f"{m['name']} ({m['category']})" for m in config["meshes"])
         lines.append(f"meshes ({len(config['meshes'])}): {meshes}; {config.get('orientations')} orientations "
-                     f"each, quality {config.get('quality')}, seed {config.get('seed')}")
+                     f"each ({config.get('yaws', 'spread')} yaws), quality {config.get('quality')}, seed {config.get('seed')}")
     lines.append("arrays (first shard):")
     for name, dtype, shape in sorted(keys):
         lines.append(f"  {name:24s} {dtype:10s} {list(shape)}")

@@ -565,3 +565,59 @@ def test_workers_die_with_a_killed_parent(assets, tmp_path):
     while any(_alive(c) for c in children) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not [c for c in children if _alive(c)], "processes outlived their killed parent"
+
+
+def _target_yaws_deg(config):
+    """The object yaw of every sample, as generate poses it (scenes only, nothing traced)."""
+    from rimr.dataset.generate.sample import _sample_scene
+    from rimr.simulator.scene import meshio
+    from rimr.simulator.scene.scenarios import ScenarioConfig
+
+    scenario = ScenarioConfig(**config.scenario)
+    assets = [meshio.load_mesh(e.path, name=e.name, **e.hints) for e in config.meshes]
+    yaws = np.zeros((len(config.meshes), config.orientations))
+    for g in range(config.num_samples):
+        m, o = config.sample(g)
+        pose = next(ob.pose for ob in _sample_scene(config, scenario, assets[m], g)[2].objects if ob.role == "object")
+        yaws[m, o] = np.degrees(np.arctan2(pose[1, 0], pose[0, 0])) % 360.0
+    return yaws
+
+
+def test_random_yaws_fill_the_turn_where_spread_yaws_repeat_one_aspect(tmp_path):
+    """With four views 90 degrees apart, four spread orientations (0/90/180/270 +- jitter) show every
+    mesh the same aspects; random yaws give each sample its own, and every mesh other ones."""
+    from rimr.dataset.generate import build_config
+    from rimr.dataset.generate.config import config_from_manifest
+
+    lines = []
+    for i in range(8):
+        trimesh.creation.box((4.0 + 0.1 * i, 1.8, 1.4)).export(tmp_path / f"box{i}.obj")
+        lines.append(f'[box{i}]\nfile = "box{i}.obj"\ncategory = "sedan"\n')
+    (tmp_path / "meshes.toml").write_text("\n".join(lines))
+    kw = dict(orientations=4, quality="draft", scenario="cars", test_fraction=0.25)
+    spread = build_config([tmp_path], **kw)
+    random = build_config([tmp_path], yaws="random", **kw)
+    assert spread.config_hash == build_config([tmp_path], yaws="spread", **kw).config_hash
+    assert "yaws" not in spread.to_dict() and random.to_dict()["yaws"] == "random"
+    assert random.config_hash != spread.config_hash
+
+    jitter = spread.scenario["yaw_jitter_deg"]
+    aspect = lambda y: (y + 45.0) % 90.0 - 45.0  # signed offset from the nearest 90-degree multiple
+    s = _target_yaws_deg(spread)
+    assert np.all(np.abs(aspect(s)) <= jitter + 1e-9)  # one aspect class, the same for every mesh
+    assert np.allclose((s - aspect(s)) % 360.0, [0, 90, 180, 270])
+    r = _target_yaws_deg(random)
+    assert r.shape == (8, 4) and len(np.unique(np.round(r, 6))) == 32
+    # the 32 aspects spread over the quarter turn: no gap of 20 degrees (spread leaves one of 80)
+    a = np.sort(aspect(r).ravel() % 90.0)
+    assert np.max(np.diff(np.r_[a, a[0] + 90.0])) < 20.0
+    assert np.max(np.abs(aspect(r))) > 2 * jitter
+    assert np.array_equal(r, _target_yaws_deg(random))  # same config and seed, same poses
+
+    manifest = {"config": random.to_dict(), "config_hash": random.config_hash}
+    assert config_from_manifest(tmp_path, manifest, [tmp_path]).yaws == "random"
+
+
+def test_generate_refuses_unknown_yaws(assets, tmp_path, capsys):
+    code, _, err = run_cli(gen_args(assets, tmp_path / "d", "--yaws", "sideways"), capsys)
+    assert code != 0 and "--yaws" in err and not (tmp_path / "d").exists()

@@ -1,5 +1,7 @@
 """The one preset loader: base chains of any depth, deep merge, cycles, one message format for the four
 kinds of presets (rigs, scenarios, training configs, reproduction plans)."""
+import dataclasses
+
 import pytest
 
 from rimr.cli.reproduce import PLANS, ReproducePlan, load_plan
@@ -96,3 +98,19 @@ def test_plan_values_are_typed_and_checked(tmp_path):
     plan.write_text('base = "cars-smoke"\nsplit = "paper"\n')
     with pytest.raises(RimrError, match=r"plan.toml: give exactly one of split and test_fraction"):
         build_dataclass(ReproducePlan, *load(PLANS, plan))
+
+
+def test_the_medium_car_plan_draws_random_yaws_and_keeps_an_even_grid_for_unseen_cars(tmp_path):
+    """64 cars x 4 orientations spread at 0/90/180/270 would show each car one set of aspects in
+    every orientation; the medium plan draws yaws at random, the unseen meshes keep 8 spread yaws."""
+    from rimr.cli.reproduce import REPO_ROOT, _generate
+    meshes = REPO_ROOT / "assets" / "cars"
+    medium = load_plan("cars", "medium")
+    config, args = _generate(medium, meshes, tmp_path / "d", 0, 1)
+    assert medium.yaws == "random" and config.yaws == "random" and args[-2:] == ["--yaws", "random"]
+    config, args = _generate(medium, meshes, tmp_path / "u", 0, 1, unseen=True)
+    assert config.yaws == "spread" and "--yaws" not in args and config.orientations == 8
+    for scale in ("smoke", "small"):  # their arguments, hence their step hashes, are as they were
+        assert "--yaws" not in _generate(load_plan("cars", scale), meshes, tmp_path / scale, 0, 1)[1]
+    with pytest.raises(RimrError, match="yaws: 'spread' or 'random'"):
+        dataclasses.replace(medium, yaws="sideways")

@@ -39,6 +39,14 @@ SAMPLE_NEUTRAL = ("shard_size", "test_orientations", "cache_cubes", "sar_rig")
 #: orientations per mesh when neither --orientations nor --split is given: a small first dataset
 #: (8 cars x 4 orientations x 4 views) that finishes in a few minutes on 2 cores
 DEFAULT_ORIENTATIONS = 4
+#: how an orientation index becomes a yaw (`GenerateConfig.yaws`):
+#: "spread": orientation o of N is the scenario's yaw step o * steps // N (N < steps; o mod steps
+#:   otherwise), the same yaws for every mesh, so a small dataset sees each side;
+#: "random": every sample draws its yaw step from its own seed, so the meshes' poses differ and fill
+#:   the turn (with a rig's four views 90 degrees apart, N = 4 spread orientations show one mesh
+#:   the same four aspects four times; random yaws show it sixteen)
+YAWS = ("spread", "random")
+DEFAULT_YAWS = "spread"
 
 
 @dataclass(frozen=True)
@@ -70,6 +78,7 @@ class GenerateConfig:
     sar_rig_json: str | None = None  #: full-scale reference rig, or None
     #: ray-cast backend of the radar tracer and the depth camera (its hits, hence the bytes, differ)
     backend: str = DEFAULT_BACKEND
+    yaws: str = DEFAULT_YAWS  #: one of YAWS: how orientation indices become yaws
 
     def __post_init__(self) -> None:
         if not self.meshes:
@@ -82,6 +91,8 @@ class GenerateConfig:
             raise RimrError(f"generate: --quality must be one of {', '.join(QUALITIES)}, got {self.quality!r}")
         if self.backend not in BACKENDS:
             raise RimrError(f"generate: --backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.yaws not in YAWS:
+            raise RimrError(f"generate: --yaws must be one of {', '.join(YAWS)}, got {self.yaws!r}")
         if any(not 0 <= o < self.orientations for o in self.test_orientations):
             raise RimrError("generate: test orientations outside 0..orientations-1")
 
@@ -106,6 +117,8 @@ class GenerateConfig:
         # what it was before the backend was configurable; any other backend names another dataset.
         if self.backend != DEFAULT_BACKEND:
             out["backend"] = self.backend
+        if self.yaws != DEFAULT_YAWS:  # likewise: spread-yaw datasets keep their hash
+            out["yaws"] = self.yaws
         return out
 
     @property
@@ -178,6 +191,7 @@ def config_from_manifest(root: str | Path, manifest: dict, meshes: Sequence[str 
             scenario=c["scenario"], quality=c["quality"], seed=c["seed"], shard_size=c["shard_size"],
             test_orientations=tuple(c["test_orientations"]), trace=c["trace"], gt_points=c["gt_points"],
             cache_cubes=c["cache_cubes"], backend=c.get("backend", DEFAULT_BACKEND),
+            yaws=c.get("yaws", DEFAULT_YAWS),
             sar_rig_json=None if c.get("sar_rig") is None else json.dumps(c["sar_rig"]))
     except (KeyError, TypeError) as exc:
         raise RimrError(f"{root}: the manifest's config lacks {exc}; cannot rebuild its samples") from None
@@ -279,7 +293,8 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
                  quality: str = "default", shard_size: int = 16, split: str | None = None,
                  test_fraction: float | None = 0.2, cache_cubes: bool = False, sar_reference: bool = False,
                  gt_points: int = 4096, mesh_overrides: dict[str, Any] | None = None,
-                 check_meshes: bool = True, backend: str = DEFAULT_BACKEND) -> GenerateConfig:
+                 check_meshes: bool = True, backend: str = DEFAULT_BACKEND,
+                 yaws: str = DEFAULT_YAWS) -> GenerateConfig:
     """Resolve and check every input of a generate run (meshes, rig, scenario, quality, split,
     backend: a backend that cannot run here is refused before anything is written)."""
     if quality not in QUALITIES:
@@ -288,6 +303,8 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
         raise RimrError(f"generate: --seed must be a non-negative integer, got {seed!r}")
     if backend not in BACKENDS:
         raise RimrError(f"generate: --backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if yaws not in YAWS:
+        raise RimrError(f"generate: --yaws must be one of {', '.join(YAWS)}, got {yaws!r}")
     reason = get_backend(backend).unavailable_reason()
     if reason is not None:
         raise RimrError(f"generate: --backend {backend} cannot run here: {reason}")
@@ -301,5 +318,5 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
     return GenerateConfig(
         meshes=entries, orientations=n_orient, rig_json=the_rig.to_json(), scenario=scen.to_dict(),
         quality=quality, seed=seed, shard_size=shard_size, test_orientations=test, trace=trace,
-        gt_points=gt_points, cache_cubes=cache_cubes, backend=backend,
+        gt_points=gt_points, cache_cubes=cache_cubes, backend=backend, yaws=yaws,
         sar_rig_json=sar_reference_rig(the_rig).to_json() if sar_reference else None)

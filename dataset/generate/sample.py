@@ -51,7 +51,8 @@ def _sample_scene(config: GenerateConfig, scenario: ScenarioConfig, obj_asset: m
     m, o = config.sample(g)
     seed = sample_seed(config.sample_hash, g)
     streams = np.random.SeedSequence(seed).spawn(5)
-    k = orientation_step(o, config.orientations, scenario.yaw_step_deg)
+    # "random": build_scene draws the yaw step from the scene seed (a function of the sample seed)
+    k = orientation_step(o, config.orientations, scenario.yaw_step_deg) if config.yaws == "spread" else None
     scene, _ = build_scene(scenario, obj_asset, _seed_int(streams[_SCENE]), config.rig, orientation=k)
     return seed, streams, scene
 
