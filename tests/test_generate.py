@@ -608,9 +608,10 @@ def test_random_yaws_fill_the_turn_where_spread_yaws_repeat_one_aspect(tmp_path)
     assert np.allclose((s - aspect(s)) % 360.0, [0, 90, 180, 270])
     r = _target_yaws_deg(random)
     assert r.shape == (8, 4) and len(np.unique(np.round(r, 6))) == 32
-    # the 32 aspects spread over the quarter turn: no gap of 20 degrees (spread leaves one of 80)
+    # the 32 aspects spread over the quarter turn: no gap of 30 degrees (spread leaves one of 80;
+    # 32 uniform draws leave one that wide with a chance of about 1e-4)
     a = np.sort(aspect(r).ravel() % 90.0)
-    assert np.max(np.diff(np.r_[a, a[0] + 90.0])) < 20.0
+    assert np.max(np.diff(np.r_[a, a[0] + 90.0])) < 30.0
     assert np.max(np.abs(aspect(r))) > 2 * jitter
     assert np.array_equal(r, _target_yaws_deg(random))  # same config and seed, same poses
 
@@ -618,6 +619,10 @@ def test_random_yaws_fill_the_turn_where_spread_yaws_repeat_one_aspect(tmp_path)
     assert config_from_manifest(tmp_path, manifest, [tmp_path]).yaws == "random"
 
 
-def test_generate_refuses_unknown_yaws(assets, tmp_path, capsys):
+def test_generate_yaws_option_reaches_the_dataset(assets, tmp_path, capsys):
     code, _, err = run_cli(gen_args(assets, tmp_path / "d", "--yaws", "sideways"), capsys)
-    assert code != 0 and "--yaws" in err and not (tmp_path / "d").exists()
+    assert code == 2 and "Invalid value for '--yaws'" in err and not (tmp_path / "d").exists()
+    code, _, err = run_cli(gen_args(assets, tmp_path / "r", "--yaws", "random", orientations=2), capsys)
+    assert code == 0, err
+    manifest = json.loads((tmp_path / "r" / "manifest.json").read_text())
+    assert manifest["config"]["yaws"] == "random"

@@ -44,7 +44,9 @@ DEFAULT_ORIENTATIONS = 4
 #:   otherwise), the same yaws for every mesh, so a small dataset sees each side;
 #: "random": every sample draws its yaw step from its own seed, so the meshes' poses differ and fill
 #:   the turn (with a rig's four views 90 degrees apart, N = 4 spread orientations show one mesh
-#:   the same four aspects four times; random yaws show it sixteen)
+#:   the same four aspects four times; random yaws show it sixteen). The step plus the scenario's
+#:   jitter is uniform over the turn when twice the jitter is a multiple of the step (the shipped
+#:   scenarios: 5 degree steps, +-5 degrees)
 YAWS = ("spread", "random")
 DEFAULT_YAWS = "spread"
 
