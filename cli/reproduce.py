@@ -20,6 +20,7 @@ from typing import Any, Callable
 
 import click
 
+from rimr.dataset.generate.config import DEFAULT_YAWS, YAWS
 from rimr.models.report import (learning_curves_figure, load_json, side_by_side_figure, stage1_figure,
                                 write_report)
 from rimr.models.stage2_networks import VARIANTS
@@ -77,7 +78,7 @@ class ReproducePlan:
     unseen_meshes: str = ""
     unseen_orientations: int = 4  #: orientations per unseen mesh, spread evenly over the turn
     #: how the dataset's orientations become yaws (`rimr-sim generate --yaws`): "spread" or "random"
-    yaws: str = "spread"
+    yaws: str = DEFAULT_YAWS
     #: the split Stage 1 and Stage 2 train on: "train", or "fit" (train less the validation split
     #: carved out of it, which then gives the learning curves)
     train_split: str = "train"
@@ -92,8 +93,8 @@ class ReproducePlan:
             raise RimrError("variants: name at least one Stage-2 variant")
         if self.train_split not in ("train", "fit"):
             raise RimrError(f"train_split: 'train' or 'fit', got {self.train_split!r}")
-        if self.yaws not in ("spread", "random"):
-            raise RimrError(f"yaws: 'spread' or 'random', got {self.yaws!r}")
+        if self.yaws not in YAWS:
+            raise RimrError(f"yaws: {' or '.join(repr(y) for y in YAWS)}, got {self.yaws!r}")
         if self.procedural_cars < 0 or self.unseen_orientations < 1:
             raise RimrError("procedural_cars must be >= 0 and unseen_orientations >= 1")
 
@@ -249,7 +250,7 @@ def _generate(plan: ReproducePlan, meshes: Path, dest: Path, seed: int, workers:
     orientations = plan.unseen_orientations if unseen else plan.orientations
     split, fraction = (None, 0.0) if unseen else (plan.split, plan.test_fraction)
     # the unseen meshes keep an even grid of yaws (axis-aligned and diagonal aspects alike)
-    yaws = "spread" if unseen else plan.yaws
+    yaws = DEFAULT_YAWS if unseen else plan.yaws
     # every mesh is loaded and checked here, before the first file is written
     config = build_config([meshes], orientations=orientations, rig=plan.rig, scenario=plan.scenario, seed=seed,
                           quality=plan.quality, split=split, test_fraction=fraction, yaws=yaws)
@@ -257,7 +258,7 @@ def _generate(plan: ReproducePlan, meshes: Path, dest: Path, seed: int, workers:
             "--quality", plan.quality, "--rig", plan.rig, "--scenario", plan.scenario, "--seed", str(seed),
             "--workers", str(workers)]
     args += ["--split", split] if split else ["--test-fraction", "0" if unseen else str(fraction)]
-    if yaws != "spread":  # the default: the other plans' arguments (and step hashes) stay as they were
+    if yaws != DEFAULT_YAWS:  # the default: the other plans' arguments (and step hashes) stay as they were
         args += ["--yaws", yaws]
     return config, args
 

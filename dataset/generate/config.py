@@ -305,8 +305,6 @@ def build_config(meshes: Sequence[str | Path], *, orientations: int | None = Non
         raise RimrError(f"generate: --seed must be a non-negative integer, got {seed!r}")
     if backend not in BACKENDS:
         raise RimrError(f"generate: --backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if yaws not in YAWS:
-        raise RimrError(f"generate: --yaws must be one of {', '.join(YAWS)}, got {yaws!r}")
     reason = get_backend(backend).unavailable_reason()
     if reason is not None:
         raise RimrError(f"generate: --backend {backend} cannot run here: {reason}")
