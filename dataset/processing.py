@@ -163,6 +163,38 @@ def radar_cube(if_samples: np.ndarray, rig: Rig) -> np.ndarray:
     return np.abs(cube).astype(np.float32)
 
 
+def azimuth_mirror_index(bins: int) -> np.ndarray:
+    """[bins] permutation that mirrors a polar cube in azimuth: cube[..., index, :, :] is the cube of the
+    scene mirrored about the sensor's x = 0 plane. Bin i holds u_(i - bins//2); its mirror holds -u,
+    bin 2 (bins//2) - i, taken modulo `bins` (the angle transform is periodic in the bin: for an even
+    count the -M/2 bin is its own mirror)."""
+    return (2 * (bins // 2) - np.arange(bins)) % bins
+
+
+def mirror_asymmetry(rig: Rig) -> str | None:
+    """Why the rig does not see a mirrored scene as its azimuth-mirrored cube, or None if it does.
+
+    Mirroring the scene (x -> -x, sensor frame) gives the cube `cube[azimuth_mirror_index(M)]` when the
+    occupied cells of the coarray are symmetric about the centre of its azimuth span (the angle weights
+    are symmetric windows over that span, so a mirrored cell has the same weight: the transform then
+    differs only by a linear phase), the element pattern is even in azimuth (cos^q, always), the
+    polarisation is vertical or horizontal (a slant polarisation mirrors to the other slant), and no SAR
+    jitter moves one stop off its mirror. The camera's principal point is the image centre, so the depth
+    image mirrors to its left-right flip. Exact up to the coarray model: a mirrored cell's TX and RX
+    are not the mirrors of the cell's own pair, which changes its phase by about k (tx - rx)^2 / (8 R),
+    falling as 1 / R (a residual of 2e-3 of the peak at 3 m, tests/test_dsp.py).
+    """
+    cells = {tuple(c) for c in rig.virtual_grid.tolist()}
+    span = int(rig.virtual_grid[:, 0].max())
+    if {(span - a, e) for a, e in cells} != cells:
+        return "its virtual array is not symmetric in azimuth"
+    if rig.sar.jitter_std_m > 0:
+        return "sar.jitter_std_m > 0 moves the slider stops off their mirror positions"
+    if rig.antenna.polarization_deg % 90.0 != 0.0:
+        return f"antenna.polarization_deg = {rig.antenna.polarization_deg} is neither vertical nor horizontal"
+    return None
+
+
 def cartesian_voxel_centres(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Voxel-centre coordinates of the Cartesian grid: x [X], height [H], depth [D] in metres."""
     spec = rig.cube

@@ -58,6 +58,10 @@ class Stage1Config:
     #: channel where 0 means "no surface" (see "Foreground head" in the module docstring); off = paper
     foreground_head: bool = False
     foreground_weight: float = 100.0  #: weight of the foreground head's binary cross-entropy
+    #: our option: each training item is replaced, with probability 1/2, by the mirrored scene's input
+    #: and depth (the cube mirrored in azimuth, the depth image flipped left-right): an exact symmetry
+    #: of a mirror-symmetric rig (`processing.mirror_asymmetry`), refused for any other; off = paper
+    mirror_augment: bool = False
     gan_weight: float = 1.0
     l1_weight: float = 1000.0
     perceptual_weight: float = 20.0

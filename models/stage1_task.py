@@ -13,6 +13,14 @@ logit f. Losses: l1_weight * mean(|d - real| over true-surface pixels, 0 elsewhe
 the pixels where depth is defined) + foreground_weight * BCE(f, real > 0) + the GAN and perceptual
 terms on the composite d * sigmoid(f), which D and VGG see as the depth image. A prediction is d where
 f > 0 (probability 1/2), else no surface: depth and the decision to draw a surface no longer mix.
+
+Mirror augmentation (our option `task.mirror_augment`, off in the paper preset). The scene mirrored
+about the sensor's x = 0 plane is another valid scene, and for a mirror-symmetric rig its cube is the
+cube mirrored in azimuth (`processing.azimuth_mirror_index`) and its depth image the left-right flip
+(`processing.mirror_asymmetry` says when that holds and checks the rig). Each training item is
+replaced by its mirror with probability 1/2, at the data's resolution, before pooling and resizing
+(mirroring does not commute with either); the draws come from the trainer's per-step generator, so a
+resumed run repeats them. Learning curves and inference see the data as it is.
 """
 from __future__ import annotations
 
@@ -25,11 +33,12 @@ import torch.nn.functional as F
 from matplotlib import colormaps
 from torch import nn
 
+from rimr.dataset.processing import azimuth_mirror_index, mirror_asymmetry
 from rimr.dataset.processing_torch import radar_cube
 from rimr.dataset.stage1 import Stage1Dataset, normalize_cube
 from rimr.simulator.radar.rig import Rig
 
-from .config import Config
+from .config import Config, ConfigError
 from .depth_filter import drop_flying_pixels
 from .perceptual import PerceptualLoss
 from .task import GanTask
@@ -63,6 +72,11 @@ class Stage1Task(GanTask):
         self.out_size = self.image_size if self.cfg.output_size == (0, 0) else tuple(self.cfg.output_size)
         self.perceptual = PerceptualLoss(self.cfg.perceptual_backbone, self.cfg.perceptual_layers) \
             if losses and self.cfg.perceptual_weight > 0 else PerceptualLoss("off")
+        if losses and self.cfg.mirror_augment:  # training: the rig must map a mirrored scene to a mirror
+            problem = "the task was built without the data's rig" if rig is None else mirror_asymmetry(rig)
+            if problem:
+                name = "" if rig is None else f" of rig {rig.name!r}"
+                raise ConfigError(f"task.mirror_augment needs a mirror-symmetric rig, but {problem}{name}")
 
     def build_networks(self) -> dict[str, nn.Module]:
         G = GeneratorR2I(self.cfg, self.net_cube, self.out_size)
@@ -94,9 +108,28 @@ class Stage1Task(GanTask):
 
     def set_input(self, batch: dict[str, Any], device: torch.device) -> None:
         self.perceptual.to(device)
-        self.cube = self.prepare_cube(self.cube_of_batch(batch, device))  # B 1 El Az R
-        depth = resize_depth(batch["depth"].to(device, non_blocking=True).float(), self.out_size)
+        self.data_cube = self.cube_of_batch(batch, device)  # B Az El R, the data's bins
+        self.data_depth = batch["depth"].to(device, non_blocking=True).float()  # B H W, the camera's
+        self._networks_view()
+
+    def _networks_view(self) -> None:
+        """The pooled network input and normalised target at the output size, from the data's."""
+        self.cube = self.prepare_cube(self.data_cube)  # B 1 El Az R
+        depth = resize_depth(self.data_depth, self.out_size)
         self.real = (depth / self.cfg.max_depth_m).clamp(0, 1)[:, None]  # B 1 H W
+
+    def augment(self, generator: torch.Generator) -> None:
+        """Mirror each item with probability 1/2 (see "Mirror augmentation" in the module docstring)."""
+        if not self.cfg.mirror_augment:
+            return
+        flip = torch.rand(self.data_cube.shape[0], generator=generator) < 0.5  # a CPU generator: any device
+        if not flip.any():
+            return
+        flip = flip.to(self.data_cube.device)
+        index = torch.as_tensor(azimuth_mirror_index(self.data_cube.shape[1]), device=self.data_cube.device)
+        self.data_cube = torch.where(flip[:, None, None, None], self.data_cube[:, index], self.data_cube)
+        self.data_depth = torch.where(flip[:, None, None], self.data_depth.flip(-1), self.data_depth)
+        self._networks_view()
 
     def forward(self, G: nn.Module) -> None:
         out = G(self.cube)

@@ -3,6 +3,7 @@
 One training step of `models/trainer.py` is
 
     task.set_input(batch, device)            # move / reshape the batch, keep what the losses need
+    task.augment(generator)                  # training steps only: random changes of that batch
     task.forward(G)                          # generator forward, keep the prediction
     if "D" in networks:                      # discriminator step (skipped for a task without D)
         terms = task.d_losses(D)             # dict of already-weighted loss terms; their sum is minimised
@@ -17,9 +18,11 @@ One training step of `models/trainer.py` is
 terms, e.g. `{"G_gan": .., "G_l1": ..}`, logged as they are plus `G_total` / `D_total`.
 
 Optional: `errors(G)` (per-item errors of G, in eval mode, on the batch given to `set_input`:
-{name: [B] tensor}, for the learning curves), `snapshot()` (an RGB uint8 image [H, W, 3] of the last batch for the PNG grid, or None) and
-`extra_state()` / `load_extra_state(state)` (more state for the checkpoint, plain data only; None
-means there is none).
+{name: [B] tensor}, for the learning curves), `snapshot()` (an RGB uint8 image [H, W, 3] of the last
+batch for the PNG grid, or None), `augment(generator)` (change the batch given to `set_input` at
+random for a training step, drawing only from `generator`, which the trainer seeds from (seed, step):
+`trainer.step_generator`; the learning curves and inference never call it) and `extra_state()` / `load_extra_state(state)`
+(more state for the checkpoint, plain data only; None means there is none).
 """
 from __future__ import annotations
 
@@ -57,6 +60,9 @@ class GanTask(abc.ABC):
 
     def errors(self, G: nn.Module) -> dict[str, torch.Tensor]:
         raise NotImplementedError(f"{type(self).__name__} has no learning-curve errors")
+
+    def augment(self, generator: torch.Generator) -> None:
+        return None
 
     def snapshot(self) -> np.ndarray | None:
         return None

@@ -23,6 +23,7 @@ environment, wraps the networks in DDP, splits the data with DistributedSampler 
 from __future__ import annotations
 
 import csv
+import hashlib
 import logging
 import math
 import os
@@ -109,6 +110,14 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def step_generator(seed: int, step: int, rank: int = 0) -> torch.Generator:
+    """The CPU generator of one training step's augmentation: a pure function of (seed, step, rank), so
+    an interrupted and resumed run draws what the uninterrupted one drew (the global RNGs do not give
+    that: a DataLoader draws from them whenever an iterator starts, i.e. also where a resume starts)."""
+    digest = hashlib.sha256(f"augment/{seed}/{step}/{rank}".encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") >> 1)
 
 
 def _worker_init(worker_id: int) -> None:
@@ -280,6 +289,7 @@ class Trainer:
             net.train()
         task, out = self.task, {}
         task.set_input(batch, self.device)
+        task.augment(step_generator(self.config.train.seed, self.step, self.dist.rank))
         with self._autocast():
             task.forward(self.nets["G"])
         if "D" in self.nets:

@@ -225,3 +225,38 @@ def test_taylor_window_matches_its_reference_and_lowers_the_angle_sidelobes():
         psl[rig.cube.angle_window] = 10 * np.log10(side / cut[i])
     assert -14.5 < psl["rect"] < -12.5  # a uniform aperture's -13.3 dB
     assert psl["taylor"] < -25.0
+
+
+@pytest.mark.parametrize("rig_name", ["iwr6843isk", "3drimr-2snap"])
+def test_a_mirrored_scene_gives_the_azimuth_mirrored_cube(rig_name):
+    """Mirror augmentation's premise (models/stage1_task.py): targets at (r, -az, el) give the cube of
+    targets at (r, az, el) with its azimuth bins permuted by azimuth_mirror_index; the residual is the
+    coarray model's near-field phase, so it falls as 1 / R."""
+    rig = load_rig(rig_name)
+    assert P.mirror_asymmetry(rig) is None
+    rng = np.random.default_rng(11)
+    n = 12
+    targets = np.stack([rng.uniform(3, 7, n), rng.uniform(-40, 40, n), rng.uniform(-15, 15, n),
+                        rng.uniform(0.1, 2.0, n)], 1)
+    mirror = P.azimuth_mirror_index(rig.cube.azimuth_bins)
+    residual = {}
+    for shift in (0.0, 297.0):  # the scene at 3-7 m and the same scene 297 m further
+        t = targets + [shift, 0, 0, 0]
+        cube = P.radar_cube(_if(rig, *t), rig)
+        mirrored = P.radar_cube(_if(rig, *(t * [1, -1, 1, 1])), rig)
+        residual[shift] = np.abs(mirrored - cube[mirror]).max() / cube.max()
+        if shift == 0.0:
+            # the index map matters: the plain reversal is one bin off and misses by far more
+            assert np.abs(mirrored - cube[::-1]).max() / cube.max() > 0.05
+    assert residual[0.0] < 5e-3
+    assert residual[297.0] < residual[0.0] / 30  # 1 / R: (5 m / 302 m) = 1 / 60
+
+
+def test_mirror_asymmetry_names_what_breaks_the_symmetry():
+    assert P.mirror_asymmetry(load_rig("iwr6843isk", {"array": {"rx": [[0, 0], [1, 0], [3, 0]]}})) == \
+        "its virtual array is not symmetric in azimuth"
+    assert "jitter" in P.mirror_asymmetry(load_rig("3drimr-2snap", {"sar": {"jitter_std_m": 1e-4}}))
+    assert "polarization" in P.mirror_asymmetry(load_rig("iwr6843isk", {"antenna": {"polarization_deg": 45.0}}))
+    assert P.mirror_asymmetry(load_rig("iwr6843isk", {"antenna": {"polarization_deg": 0.0}})) is None
+    assert list(P.azimuth_mirror_index(8)) == [0, 7, 6, 5, 4, 3, 2, 1]  # u_k -> u_-k, k = i - 4
+    assert list(P.azimuth_mirror_index(5)) == [4, 3, 2, 1, 0]  # k = i - 2

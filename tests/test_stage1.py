@@ -271,3 +271,54 @@ def test_discriminator_learns_to_tell_real_from_fake():
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[0] > 0.2 and losses[-1] < 0.15, losses
+
+
+def test_mirror_augmentation_mirrors_the_drawn_items_at_the_datas_resolution():
+    rig = load_rig("3drimr-2snap")
+    cfg = load_config("cpu", ["train.device=cpu", "task.perceptual_weight=0", "task.mirror_augment=true"],
+                      stage="stage1")
+    task = Stage1Task(cfg, PAPER_INFO, rig=rig)
+    data = TinyStage1(6)
+    batch = {k: torch.stack([torch.as_tensor(data[i][k]) for i in range(6)]) for k in ("cube", "depth")}
+    batch["depth"][:, :, :42] += 1.0  # left-right asymmetric, with an edge between columns 41 and 42
+    cpu = torch.device("cpu")
+    task.set_input(batch, cpu)
+    plain_cube, plain_real = task.cube.clone(), task.real.clone()
+    flip = torch.rand(6, generator=torch.Generator().manual_seed(1)) < 0.5
+    assert 0 < int(flip.sum()) < 6
+    task.augment(torch.Generator().manual_seed(1))
+    # the mirrored items are those of the mirrored scene, pooled and resized after mirroring
+    mirror = torch.as_tensor(processing.azimuth_mirror_index(64))
+    want_cube = task.prepare_cube(torch.where(flip[:, None, None, None], batch["cube"][:, mirror], batch["cube"]))
+    want_depth = torch.where(flip[:, None, None], batch["depth"].flip(-1), batch["depth"])
+    assert torch.equal(task.cube, want_cube)
+    task.set_input({"cube": batch["cube"], "depth": want_depth}, cpu)
+    mirrored_real = task.real.clone()
+    task.set_input(batch, cpu)
+    task.augment(torch.Generator().manual_seed(1))
+    assert torch.equal(task.real, mirrored_real)
+    assert torch.equal(task.cube[~flip], plain_cube[~flip]) and torch.equal(task.real[~flip], plain_real[~flip])
+    assert not torch.equal(task.real[flip], plain_real[flip])
+    # resizing 256 -> 64 samples columns 4j + 2, the flip of the resized image 254 - 4j, a column off
+    # the mirror (253 - 4j): they differ at an edge between columns 4i + 1 and 4i + 2
+    assert not torch.equal(task.real[flip], plain_real[flip].flip(-1))
+    # off (the paper's setting): nothing changes and no random number is drawn
+    off = Stage1Task(load_config("cpu", ["train.device=cpu", "task.perceptual_weight=0"], stage="stage1"),
+                     PAPER_INFO)
+    off.set_input(batch, cpu)
+    generator = torch.Generator().manual_seed(1)
+    off.augment(generator)
+    assert torch.equal(off.cube, plain_cube) and torch.equal(generator.get_state(),
+                                                             torch.Generator().manual_seed(1).get_state())
+
+
+def test_mirror_augmentation_is_refused_for_an_asymmetric_rig():
+    from rimr.models.config import ConfigError
+    cfg = load_config("cpu", ["train.device=cpu", "task.perceptual_weight=0", "task.mirror_augment=true"],
+                      stage="stage1")
+    bent = load_rig("iwr6843isk", {"array": {"rx": [[0, 0], [1, 0], [3, 0]]}})
+    with pytest.raises(ConfigError, match="mirror-symmetric rig, but its virtual array is not symmetric"):
+        Stage1Task(cfg, PAPER_INFO, rig=bent)
+    with pytest.raises(ConfigError, match="without the data's rig"):
+        Stage1Task(cfg, PAPER_INFO)
+    Stage1Task(cfg, PAPER_INFO, losses=False)  # inference never mirrors: no rig needed

@@ -58,6 +58,9 @@ class ToyTask(GanTask):
         self.x, self.y = batch["x"].to(device), batch["y"].to(device)
         self.seen.extend(int(i) for i in batch["index"])
 
+    def augment(self, generator):  # training steps only: the resume and curve tests cover it
+        self.x = self.x + 0.01 * torch.randn(self.x.shape, generator=generator).to(self.x.device)
+
     def forward(self, G):
         self.fake = G(self.x)
 
