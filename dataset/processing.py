@@ -174,22 +174,26 @@ def azimuth_mirror_index(bins: int) -> np.ndarray:
 def mirror_asymmetry(rig: Rig) -> str | None:
     """Why the rig does not see a mirrored scene as its azimuth-mirrored cube, or None if it does.
 
-    Mirroring the scene (x -> -x, sensor frame) gives the cube `cube[azimuth_mirror_index(M)]` when the
-    occupied cells of the coarray are symmetric about the centre of its azimuth span (the angle weights
-    are symmetric windows over that span, so a mirrored cell has the same weight: the transform then
-    differs only by a linear phase), the element pattern is even in azimuth (cos^q, always), the
-    polarisation is vertical or horizontal (a slant polarisation mirrors to the other slant), and no SAR
-    jitter moves one stop off its mirror. The camera's principal point is the image centre, so the depth
-    image mirrors to its left-right flip. Exact up to the coarray model: a mirrored cell's TX and RX
-    are not the mirrors of the cell's own pair, which changes its phase by about k (tx - rx)^2 / (8 R),
-    falling as 1 / R (a residual of 2e-3 of the peak at 3 m, tests/test_dsp.py).
+    Mirroring the scene about the sensor's x = 0 plane gives the cube `cube[azimuth_mirror_index(M)]`
+    when the virtual elements, counted with their repeats, are symmetric about that plane: then their
+    grid cells are too, about the centre of the azimuth span, the angle weights (symmetric windows over
+    the span) give a mirrored cell the weight of its own, and the sensor origin (the centroid of the
+    phase centres) lies on the mirror plane. A set of cells that is symmetric but shared unevenly puts
+    the origin off that plane: one target still mirrors, but two in one range bin interfere with the
+    wrong phase (tests/test_dsp.py). Further: the element pattern is even in azimuth (cos^q, always),
+    the polarisation vertical or horizontal (a slant polarisation mirrors to the other slant), and no
+    SAR jitter moves a stop off its mirror. The camera's principal point is the image centre, so the
+    depth image mirrors to its left-right flip. Exact up to the coarray model: a mirrored cell's TX and
+    RX are not the mirrors of the cell's own pair, which changes its phase by about k (tx - rx)^2 / (8 R),
+    falling as 1 / R (a residual of a few 1e-3 of the peak at 3-7 m).
     """
-    cells = {tuple(c) for c in rig.virtual_grid.tolist()}
-    span = int(rig.virtual_grid[:, 0].max())
-    if {(span - a, e) for a, e in cells} != cells:
-        return "its virtual array is not symmetric in azimuth"
     if rig.sar.jitter_std_m > 0:
         return "sar.jitter_std_m > 0 moves the slider stops off their mirror positions"
+    v = np.round(rig.virtual_positions_m[:, :2] / rig.chirp.wavelength_m, 6)  # (x, y) in wavelengths
+    if not np.array_equal(np.unique(v, axis=0, return_counts=True)[1],
+                          np.unique(v * [-1.0, 1.0], axis=0, return_counts=True)[1]) or \
+            not np.array_equal(np.unique(v, axis=0), np.unique(v * [-1.0, 1.0], axis=0)):
+        return "its virtual elements are not symmetric about the sensor's vertical plane"
     if rig.antenna.polarization_deg % 90.0 != 0.0:
         return f"antenna.polarization_deg = {rig.antenna.polarization_deg} is neither vertical nor horizontal"
     return None

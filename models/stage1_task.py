@@ -20,7 +20,8 @@ cube mirrored in azimuth (`processing.azimuth_mirror_index`) and its depth image
 (`processing.mirror_asymmetry` says when that holds and checks the rig). Each training item is
 replaced by its mirror with probability 1/2, at the data's resolution, before pooling and resizing
 (mirroring does not commute with either); the draws come from the trainer's per-step generator, so a
-resumed run repeats them. Learning curves and inference see the data as it is.
+resumed run repeats them. Learning curves and inference see the data as it is; the training snapshots
+(`images/`) show the batch as trained on, mirrored items included.
 """
 from __future__ import annotations
 
@@ -108,27 +109,27 @@ class Stage1Task(GanTask):
 
     def set_input(self, batch: dict[str, Any], device: torch.device) -> None:
         self.perceptual.to(device)
-        self.data_cube = self.cube_of_batch(batch, device)  # B Az El R, the data's bins
-        self.data_depth = batch["depth"].to(device, non_blocking=True).float()  # B H W, the camera's
+        self.input_cube = self.cube_of_batch(batch, device)  # B Az El R, the data's bins
+        self.input_depth = batch["depth"].to(device, non_blocking=True).float()  # B H W, the camera's
         self._networks_view()
 
     def _networks_view(self) -> None:
         """The pooled network input and normalised target at the output size, from the data's."""
-        self.cube = self.prepare_cube(self.data_cube)  # B 1 El Az R
-        depth = resize_depth(self.data_depth, self.out_size)
+        self.cube = self.prepare_cube(self.input_cube)  # B 1 El Az R
+        depth = resize_depth(self.input_depth, self.out_size)
         self.real = (depth / self.cfg.max_depth_m).clamp(0, 1)[:, None]  # B 1 H W
 
     def augment(self, generator: torch.Generator) -> None:
         """Mirror each item with probability 1/2 (see "Mirror augmentation" in the module docstring)."""
         if not self.cfg.mirror_augment:
             return
-        flip = torch.rand(self.data_cube.shape[0], generator=generator) < 0.5  # a CPU generator: any device
+        flip = torch.rand(self.input_cube.shape[0], generator=generator) < 0.5  # a CPU generator: any device
         if not flip.any():
             return
-        flip = flip.to(self.data_cube.device)
-        index = torch.as_tensor(azimuth_mirror_index(self.data_cube.shape[1]), device=self.data_cube.device)
-        self.data_cube = torch.where(flip[:, None, None, None], self.data_cube[:, index], self.data_cube)
-        self.data_depth = torch.where(flip[:, None, None], self.data_depth.flip(-1), self.data_depth)
+        flip = flip.to(self.input_cube.device)
+        index = torch.as_tensor(azimuth_mirror_index(self.input_cube.shape[1]), device=self.input_cube.device)
+        self.input_cube = torch.where(flip[:, None, None, None], self.input_cube[:, index], self.input_cube)
+        self.input_depth = torch.where(flip[:, None, None], self.input_depth.flip(-1), self.input_depth)
         self._networks_view()
 
     def forward(self, G: nn.Module) -> None:

@@ -227,34 +227,55 @@ def test_taylor_window_matches_its_reference_and_lowers_the_angle_sidelobes():
     assert psl["taylor"] < -25.0
 
 
-@pytest.mark.parametrize("rig_name", ["iwr6843isk", "3drimr-2snap"])
+UNEVEN = {"array": {"tx": [[0, 0], [1, 0], [3, 0]], "rx": [[0, 0], [1, 0], [2, 0], [3, 0]]}}
+
+
+def _mirror_residuals(rig):
+    """Max |cube of the mirrored targets - azimuth-mirrored cube| / peak for six pairs of targets, each
+    pair in one range bin (so they interfere), at 3-7 m and the same scene 297 m further."""
+    rng = np.random.default_rng(11)
+    r = rng.uniform(3, 7, 6)
+    targets = np.concatenate([np.stack([r, rng.uniform(-40, 40, 6), rng.uniform(-15, 15, 6),
+                                        rng.uniform(0.5, 2.0, 6)], 1) for _ in range(2)])
+    mirror = P.azimuth_mirror_index(rig.cube.azimuth_bins)
+    out = []
+    for shift in (0.0, 297.0):
+        t = targets + [shift, 0, 0, 0]
+        cube = P.radar_cube(_if(rig, *t), rig)
+        mirrored = P.radar_cube(_if(rig, *(t * [1, -1, 1, 1])), rig)
+        out.append(np.abs(mirrored - cube[mirror]).max() / cube.max())
+        if shift == 0.0:  # the index map matters: the plain reversal is one bin off and misses by far more
+            assert np.abs(mirrored - cube[::-1]).max() / cube.max() > 0.05
+    return out
+
+
+@pytest.mark.parametrize("rig_name", ["iwr6843isk", "3drimr-2snap", "3drimr-sar"])
 def test_a_mirrored_scene_gives_the_azimuth_mirrored_cube(rig_name):
     """Mirror augmentation's premise (models/stage1_task.py): targets at (r, -az, el) give the cube of
     targets at (r, az, el) with its azimuth bins permuted by azimuth_mirror_index; the residual is the
     coarray model's near-field phase, so it falls as 1 / R."""
     rig = load_rig(rig_name)
     assert P.mirror_asymmetry(rig) is None
-    rng = np.random.default_rng(11)
-    n = 12
-    targets = np.stack([rng.uniform(3, 7, n), rng.uniform(-40, 40, n), rng.uniform(-15, 15, n),
-                        rng.uniform(0.1, 2.0, n)], 1)
-    mirror = P.azimuth_mirror_index(rig.cube.azimuth_bins)
-    residual = {}
-    for shift in (0.0, 297.0):  # the scene at 3-7 m and the same scene 297 m further
-        t = targets + [shift, 0, 0, 0]
-        cube = P.radar_cube(_if(rig, *t), rig)
-        mirrored = P.radar_cube(_if(rig, *(t * [1, -1, 1, 1])), rig)
-        residual[shift] = np.abs(mirrored - cube[mirror]).max() / cube.max()
-        if shift == 0.0:
-            # the index map matters: the plain reversal is one bin off and misses by far more
-            assert np.abs(mirrored - cube[::-1]).max() / cube.max() > 0.05
-    assert residual[0.0] < 5e-3
-    assert residual[297.0] < residual[0.0] / 30  # 1 / R: (5 m / 302 m) = 1 / 60
+    near, far = _mirror_residuals(rig)
+    assert near < 5e-3
+    assert far < near / 30  # 1 / R: (5 m / 302 m) = 1 / 60
+
+
+def test_an_unevenly_shared_coarray_is_not_mirror_symmetric():
+    """Cells 0-6 are all occupied, a symmetric set, but shared 1, 2, 2, 3, 2, 1, 1 times: the centroid,
+    the sensor origin, is off the span's centre, and targets that share a range bin interfere with the
+    wrong phase at any range. mirror_asymmetry must refuse it."""
+    rig = load_rig("iwr6843isk", UNEVEN)
+    cells, _, counts = P.grid_cells(rig)
+    assert cells[:, 0].tolist() == list(range(7)) and counts.tolist() == [1, 2, 2, 3, 2, 1, 1]
+    assert P.mirror_asymmetry(rig) == "its virtual elements are not symmetric about the sensor's vertical plane"
+    near, far = _mirror_residuals(rig)
+    assert far > 1e-3  # 50 times the symmetric rigs' residual at that range: not a near-field term
 
 
 def test_mirror_asymmetry_names_what_breaks_the_symmetry():
     assert P.mirror_asymmetry(load_rig("iwr6843isk", {"array": {"rx": [[0, 0], [1, 0], [3, 0]]}})) == \
-        "its virtual array is not symmetric in azimuth"
+        "its virtual elements are not symmetric about the sensor's vertical plane"
     assert "jitter" in P.mirror_asymmetry(load_rig("3drimr-2snap", {"sar": {"jitter_std_m": 1e-4}}))
     assert "polarization" in P.mirror_asymmetry(load_rig("iwr6843isk", {"antenna": {"polarization_deg": 45.0}}))
     assert P.mirror_asymmetry(load_rig("iwr6843isk", {"antenna": {"polarization_deg": 0.0}})) is None

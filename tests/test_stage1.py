@@ -317,7 +317,7 @@ def test_mirror_augmentation_is_refused_for_an_asymmetric_rig():
     cfg = load_config("cpu", ["train.device=cpu", "task.perceptual_weight=0", "task.mirror_augment=true"],
                       stage="stage1")
     bent = load_rig("iwr6843isk", {"array": {"rx": [[0, 0], [1, 0], [3, 0]]}})
-    with pytest.raises(ConfigError, match="mirror-symmetric rig, but its virtual array is not symmetric"):
+    with pytest.raises(ConfigError, match="mirror-symmetric rig, but its virtual elements are not symmetric"):
         Stage1Task(cfg, PAPER_INFO, rig=bent)
     with pytest.raises(ConfigError, match="without the data's rig"):
         Stage1Task(cfg, PAPER_INFO)

@@ -12,7 +12,7 @@ from rimr.models.checkpoints import read_checkpoint as load_checkpoint
 from rimr.models.config import Config, ConfigError, OptimConfig, TrainConfig, parse_override
 from rimr.models.stages import load_config
 from rimr.models.task import GanTask
-from rimr.models.trainer import Trainer
+from rimr.models.trainer import Trainer, step_generator
 from rimr.simulator.errors import RimrError
 
 
@@ -43,6 +43,7 @@ class ToyTask(GanTask):
     def __init__(self, config, info):
         self.cfg = config.task
         self.seen = []
+        self.draws = []
 
     def build_generator(self):
         return nn.Sequential(nn.Linear(4, self.cfg.width), nn.BatchNorm1d(self.cfg.width), nn.ReLU(),
@@ -59,6 +60,7 @@ class ToyTask(GanTask):
         self.seen.extend(int(i) for i in batch["index"])
 
     def augment(self, generator):  # training steps only: the resume and curve tests cover it
+        self.draws.append(float(torch.rand(1, generator=generator)))
         self.x = self.x + 0.01 * torch.randn(self.x.shape, generator=generator).to(self.x.device)
 
     def forward(self, G):
@@ -135,6 +137,16 @@ def test_resume_continues_identically(tmp_path):
         assert all(torch.equal(sa["state"][i]["exp_avg"], sb["state"][i]["exp_avg"]) for i in sa["state"])
     # the resumed run saw exactly the batches the uninterrupted one saw after step 4
     assert part.task.seen + resumed.task.seen == full.task.seen
+
+
+def test_each_training_step_augments_with_its_own_generator(tmp_path):
+    trainer = Trainer(toy_config(), ToyData(), tmp_path / "r", ToyTask)
+    trainer.fit(max_steps=5)
+    want = [float(torch.rand(1, generator=step_generator(7, s))) for s in range(5)]
+    assert trainer.task.draws == want and len(set(want)) == 5  # called once a step, each step's own
+    first = lambda g: float(torch.rand(1, generator=g))  # noqa: E731
+    assert first(step_generator(7, 3, 0)) == first(step_generator(7, 3, 0))
+    assert len({first(step_generator(7, 3, 0)), first(step_generator(7, 3, 1)), first(step_generator(8, 3, 0))}) == 3
 
 
 def _read_curve(path):
