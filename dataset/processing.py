@@ -190,9 +190,8 @@ def mirror_asymmetry(rig: Rig) -> str | None:
     if rig.sar.jitter_std_m > 0:
         return "sar.jitter_std_m > 0 moves the slider stops off their mirror positions"
     v = np.round(rig.virtual_positions_m[:, :2] / rig.chirp.wavelength_m, 6)  # (x, y) in wavelengths
-    if not np.array_equal(np.unique(v, axis=0, return_counts=True)[1],
-                          np.unique(v * [-1.0, 1.0], axis=0, return_counts=True)[1]) or \
-            not np.array_equal(np.unique(v, axis=0), np.unique(v * [-1.0, 1.0], axis=0)):
+    m = v * [-1.0, 1.0]
+    if not np.array_equal(v[np.lexsort(v.T)], m[np.lexsort(m.T)]):  # equal as multisets
         return "its virtual elements are not symmetric about the sensor's vertical plane"
     if rig.antenna.polarization_deg % 90.0 != 0.0:
         return f"antenna.polarization_deg = {rig.antenna.polarization_deg} is neither vertical nor horizontal"
