@@ -48,6 +48,8 @@ class StagePlan:
     set: tuple[str, ...] = ()  #: `--set KEY=VALUE` overrides
     #: Stage 1 only: `--flying-pixel-jump-m` of its predict and evaluate steps (None = the checkpoint's)
     flying_pixel_jump_m: float | None = None
+    #: Stage 1 only: `--test-time-mirror` of its predict and evaluate steps (None = the checkpoint's)
+    test_time_mirror: bool | None = None
 
     def __post_init__(self) -> None:
         if self.steps < 0:
@@ -87,8 +89,9 @@ class ReproducePlan:
         if (self.split is None) == (self.test_fraction is None):
             raise RimrError(f"give exactly one of split and test_fraction, got {self.split!r} and "
                             f"{self.test_fraction!r}")
-        if self.stage2.flying_pixel_jump_m is not None:
-            raise RimrError("stage2.flying_pixel_jump_m: only Stage 1 predicts depth")
+        for key in ("flying_pixel_jump_m", "test_time_mirror"):
+            if getattr(self.stage2, key) is not None:
+                raise RimrError(f"stage2.{key}: only Stage 1 predicts depth")
         if not self.variants:
             raise RimrError("variants: name at least one Stage-2 variant")
         if self.train_split not in ("train", "fit"):
@@ -340,6 +343,8 @@ def _reproduce(plan: ReproducePlan, out: Path, experiment: str, scale: str, mesh
     stage1_opts = []
     if plan.stage1.flying_pixel_jump_m is not None:
         stage1_opts = ["--flying-pixel-jump-m", str(plan.stage1.flying_pixel_jump_m)]
+    if plan.stage1.test_time_mirror is not None:  # absent: the other plans' arguments (and hashes) stay
+        stage1_opts.append("--test-time-mirror" if plan.stage1.test_time_mirror else "--no-test-time-mirror")
     p1 = ["predict", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--out", str(pred1),
           "--device", device, *stage1_opts]
     steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _rimr(p1))

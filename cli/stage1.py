@@ -41,6 +41,9 @@ _TASK_OPTIONS = [
     click.option("--flying-pixel-jump-m", type=finite_float(0.0), default=None,
                  help="Drop predicted silhouette pixels this far in front of a neighbour (0 = off) "
                       "[default: task.flying_pixel_jump_m of the checkpoint]."),
+    click.option("--test-time-mirror/--no-test-time-mirror", default=None,
+                 help="Also predict from the azimuth-mirrored cube and combine the two (mirror-symmetric rigs) "
+                      "[default: task.test_time_mirror of the checkpoint]."),
     click.option("--workers", type=NON_NEGATIVE_INT, default=1, show_default=True, help="DataLoader worker processes."),
 ]
 
@@ -51,7 +54,8 @@ def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None
     if len(ds) == 0:
         raise RimrError(f"{data}: no Stage-1 items in split {split or 'all'!r}")
     ckpt, task, G = inference.load(checkpoint, ds.rig, foreground_min_m=options["min_depth_m"],
-                                   flying_pixel_jump_m=options["flying_pixel_jump_m"])
+                                   flying_pixel_jump_m=options["flying_pixel_jump_m"],
+                                   test_time_mirror=options["test_time_mirror"])
     return ds, ckpt, task, G
 
 
@@ -83,7 +87,10 @@ def predict(inference: Inference, checkpoint: Path, data: Path, split: str | Non
                    f"({done[0]}/{len(ds)})", err=True)
         return depth
 
-    note = {"checkpoint": str(checkpoint), "step": int(ckpt["step"]), "config": ckpt["config"], "source": str(data)}
+    # the config as predicted with: the checkpoint's, with the inference settings this command changed
+    inference_settings = {k: getattr(task.cfg, k) for k in ("foreground_min_m", "flying_pixel_jump_m", "test_time_mirror")}
+    note = {"checkpoint": str(checkpoint), "step": int(ckpt["step"]), "config": task.config.to_dict(),
+            "inference": inference_settings, "source": str(data)}
     entries = write_depth_predictions(ds.data, folder, depth_of_shard, note)
     click.echo(f"rimr: {len(entries)} shards with {done[0]} predicted depth images")
 

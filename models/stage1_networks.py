@@ -62,6 +62,10 @@ class Stage1Config:
     #: and depth (the cube mirrored in azimuth, the depth image flipped left-right): an exact symmetry
     #: of a mirror-symmetric rig (`processing.mirror_asymmetry`), refused for any other; off = paper
     mirror_augment: bool = False
+    #: our option, an inference setting: predict from the cube and from its azimuth mirror (the mirrored
+    #: scene's cube, same rig condition as mirror_augment) and combine the two, the second flipped back
+    #: (see "Test-time mirror" in models/stage1_task.py); off = paper
+    test_time_mirror: bool = False
     gan_weight: float = 1.0
     l1_weight: float = 1000.0
     perceptual_weight: float = 20.0

@@ -22,6 +22,18 @@ replaced by its mirror with probability 1/2, at the data's resolution, before po
 (mirroring does not commute with either); the draws come from the trainer's per-step generator, so a
 resumed run repeats them. Learning curves and inference see the data as it is; the training snapshots
 (`images/`) show the batch as trained on, mirrored items included.
+
+Test-time mirror (our option `task.test_time_mirror`, an inference setting of predict and evaluate, off
+in the paper preset). Under the same rig condition, G sees the view twice: the cube, and its azimuth
+mirror (the mirrored scene), whose output is flipped back left-right. Two estimates of one view
+whose errors are not the same (G is not mirror-equivariant) are combined: without the foreground head
+the two depth outputs are averaged; with it, the foreground probability is the mean of the two
+sigmoid(f), a pixel is surface where that mean exceeds 1/2, and its depth is the mean of the two depths
+weighted by their probabilities (a depth whose own branch says "no surface" is untrained there and
+should not pull the other). The learning curves during training use the single pass. Exact at the
+output's resolution up to the output resize: G's target is the camera image resized with the pixel at
+each output pixel's centre, which is symmetric only when the camera width is an odd multiple of the
+output's (a quarter output pixel off otherwise, e.g. 256 -> 64).
 """
 from __future__ import annotations
 
@@ -54,6 +66,17 @@ def resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(depth[:, None], size=size, mode="nearest-exact")[:, 0]
 
 
+def mirror_combined(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Two outputs [B, 1 or 2, H, W] of G for one view -> one (see "Test-time mirror"): the mean of a
+    depth-only output; for the foreground head, [depth weighted by foreground probability, logit of
+    the mean probability]."""
+    if a.shape[1] == 1:
+        return 0.5 * (a + b)
+    pa, pb = torch.sigmoid(a[:, 1:]), torch.sigmoid(b[:, 1:])
+    depth = (pa * a[:, :1] + pb * b[:, :1]) / (pa + pb).clamp_min(1e-12)
+    return torch.cat([depth, torch.logit(0.5 * (pa + pb), eps=1e-7)], 1)
+
+
 class Stage1Task(GanTask):
     """The Stage-1 GAN task for `models.trainer.Trainer`.
 
@@ -73,11 +96,13 @@ class Stage1Task(GanTask):
         self.out_size = self.image_size if self.cfg.output_size == (0, 0) else tuple(self.cfg.output_size)
         self.perceptual = PerceptualLoss(self.cfg.perceptual_backbone, self.cfg.perceptual_layers) \
             if losses and self.cfg.perceptual_weight > 0 else PerceptualLoss("off")
-        if losses and self.cfg.mirror_augment:  # training: the rig must map a mirrored scene to a mirror
-            problem = "the task was built without the data's rig" if rig is None else mirror_asymmetry(rig)
-            if problem:
+        for key, needed in (("mirror_augment", losses and self.cfg.mirror_augment),  # training only
+                            ("test_time_mirror", self.cfg.test_time_mirror)):
+            problem = needed and ("the task was built without the data's rig" if rig is None
+                                  else mirror_asymmetry(rig))
+            if problem:  # the rig must map a mirrored scene to a mirrored cube
                 name = "" if rig is None else f" of rig {rig.name!r}"
-                raise ConfigError(f"task.mirror_augment needs a mirror-symmetric rig, but {problem}{name}")
+                raise ConfigError(f"task.{key} needs a mirror-symmetric rig, but {problem}{name}")
 
     def build_networks(self) -> dict[str, nn.Module]:
         G = GeneratorR2I(self.cfg, self.net_cube, self.out_size)
@@ -171,7 +196,11 @@ class Stage1Task(GanTask):
     @torch.no_grad()
     def predict(self, G: nn.Module, cube: torch.Tensor) -> torch.Tensor:
         """[B, Az, El, R] dataset cubes -> [B, H, W] metric depth at the model's output size, 0 = none."""
-        return self._depth(G(self.prepare_cube(cube)).float())
+        out = G(self.prepare_cube(cube)).float()
+        if self.cfg.test_time_mirror:
+            index = torch.as_tensor(azimuth_mirror_index(cube.shape[1]), device=cube.device)
+            out = mirror_combined(out, G(self.prepare_cube(cube[:, index])).float().flip(-1))
+        return self._depth(out)
 
     @torch.no_grad()
     def errors(self, G: nn.Module) -> dict[str, torch.Tensor]:

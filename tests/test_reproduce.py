@@ -107,6 +107,15 @@ def test_unknown_plan_lists_what_exists():
         load_plan("cars", "huge")
 
 
+def test_plans_are_read_and_stage1_only_settings_refused_for_stage2():
+    import dataclasses
+    plan = load_plan("cars", "medium")
+    assert plan.stage1.flying_pixel_jump_m == 0.25 and isinstance(plan.stage1.test_time_mirror, (bool, type(None)))
+    for key, value in (("flying_pixel_jump_m", 0.25), ("test_time_mirror", True)):
+        with pytest.raises(RimrError, match=f"stage2.{key}: only Stage 1 predicts depth"):
+            dataclasses.replace(plan, stage2=dataclasses.replace(plan.stage2, **{key: value}))
+
+
 def _constant_depth_stage1(src, dst, depth_m):
     """A Stage-1 checkpoint whose generator predicts `depth_m` at every pixel: a model with a known answer."""
     import torch

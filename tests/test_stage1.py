@@ -15,7 +15,7 @@ from rimr.dataset import processing
 from rimr.dataset.shards import open_dataset
 from rimr.models.classical import classical_depth
 from rimr.models.stage1_networks import orient_cube, skip_map
-from rimr.models.stage1_task import Stage1Task
+from rimr.models.stage1_task import Stage1Task, mirror_combined
 from rimr.models.stages import load_config
 from rimr.models.trainer import Trainer
 from rimr.simulator.geometry import spherical_to_sensor
@@ -229,6 +229,14 @@ def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
     assert sample["camera/depth"].shape == (2, 48, 64)
     assert np.array_equal(sample["object/box"], src["object/box"])
     assert not out.has("radar/if")
+    # the test-time mirror, an inference setting: other depth, same folder layout
+    _cli(["predict", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--out",
+          str(tmp_path / "pred-mirror"), "--workers", "0", "--test-time-mirror"])
+    mirrored = open_dataset(tmp_path / "pred-mirror")
+    assert mirrored.read(3, ["camera/depth"])["camera/depth"].shape == (2, 48, 64)
+    for folder, on in ((pred, False), (tmp_path / "pred-mirror", True)):  # what made them, in the manifest
+        made = json.loads((folder / "manifest.json").read_text())["stage1_prediction"]
+        assert made["inference"]["test_time_mirror"] is on
 
     capsys.readouterr()
     _cli(["evaluate", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--split", "all",
@@ -322,3 +330,49 @@ def test_mirror_augmentation_is_refused_for_an_asymmetric_rig():
     with pytest.raises(ConfigError, match="without the data's rig"):
         Stage1Task(cfg, PAPER_INFO)
     Stage1Task(cfg, PAPER_INFO, losses=False)  # inference never mirrors: no rig needed
+
+
+def test_test_time_mirror_makes_the_prediction_mirror_equivariant():
+    # G alone is not mirror-equivariant; G on the cube combined with G on its azimuth mirror (flipped
+    # back) is, by construction, for any weights: predicting the mirrored scene gives the flipped image.
+    # With the flying-pixel filter on (the cpu preset's 0.25 m) the filter's own symmetry is tested too.
+    rig = load_rig("3drimr-2snap")
+    cube = torch.rand(2, 64, 64, 256, generator=torch.Generator().manual_seed(3))
+    mirrored = cube[:, torch.as_tensor(processing.azimuth_mirror_index(64))]
+    for jump, least in ((0.0, 0.2), (0.25, 0.005)):
+        over = ["train.device=cpu", "task.perceptual_weight=0", "task.foreground_head=true",
+                f"task.flying_pixel_jump_m={jump}"]
+        plain = Stage1Task(load_config("cpu", over, stage="stage1"), PAPER_INFO, rig=rig, losses=False)
+        task = Stage1Task(load_config("cpu", [*over, "task.test_time_mirror=true"], stage="stage1"), PAPER_INFO,
+                          rig=rig, losses=False)
+        torch.manual_seed(0)
+        G = plain.build_networks()["G"].eval()
+        with torch.no_grad():
+            G.last.bias.copy_(torch.tensor([0.0, 0.0]))  # depth 5 m, surface on about half of the pixels
+        once, once_mirrored = plain.predict(G, cube), plain.predict(G, mirrored)
+        both, both_mirrored = task.predict(G, cube), task.predict(G, mirrored)
+        assert float((both > 0).float().mean()) > least  # surface and background to compare
+        assert not torch.equal(once_mirrored, once.flip(-1))
+        assert torch.equal(both_mirrored, both.flip(-1))
+        assert not torch.equal(both, once)
+
+
+def test_mirror_combined_weights_depth_by_foreground_probability():
+    a = torch.tensor([0.4, 3.0]).view(1, 2, 1, 1)  # surely surface at 0.4
+    b = torch.tensor([0.9, -3.0]).view(1, 2, 1, 1)  # surely none; its depth is untrained there
+    out = mirror_combined(a, b)
+    pa, pb = 1 / (1 + math.exp(-3.0)), 1 / (1 + math.exp(3.0))
+    assert float(out[0, 0]) == pytest.approx((pa * 0.4 + pb * 0.9) / (pa + pb), rel=1e-6)
+    assert float(out[0, 1]) == pytest.approx(0.0, abs=1e-6)  # mean probability 1/2
+    c = torch.tensor([0.2, 1.0]).view(1, 2, 1, 1)
+    assert float(torch.sigmoid(mirror_combined(a, c)[0, 1])) == pytest.approx((pa + 1 / (1 + math.exp(-1))) / 2)
+    assert torch.equal(mirror_combined(a[:, :1], b[:, :1]), 0.5 * (a[:, :1] + b[:, :1]))  # no head: the mean
+
+
+def test_test_time_mirror_is_refused_for_an_asymmetric_rig():
+    from rimr.models.config import ConfigError
+    cfg = load_config("cpu", ["train.device=cpu", "task.perceptual_weight=0", "task.test_time_mirror=true"],
+                      stage="stage1")
+    bent = load_rig("iwr6843isk", {"array": {"rx": [[0, 0], [1, 0], [3, 0]]}})
+    with pytest.raises(ConfigError, match="test_time_mirror needs a mirror-symmetric rig, but its virtual"):
+        Stage1Task(cfg, PAPER_INFO, rig=bent, losses=False)
