@@ -29,15 +29,18 @@ from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file
 
 from .common import NON_NEGATIVE_INT
+from .stage1 import INFERENCE_OPTIONS, inference_settings
 
 
 def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample: int, device: str = "auto",
-                       seed: int = 0, label: str | Path | None = None) -> dict[str, np.ndarray]:
+                       seed: int = 0, label: str | Path | None = None,
+                       stage1_settings: dict | None = None) -> dict[str, np.ndarray]:
     """{"points" [m, 3], "coarse" [n, 3], "depth" [V, H, W]} in the world frame (metres) for one sample.
 
     The Stage-1 checkpoint is checked against the data's rig (every field its cubes depend on), and
     the sample must hold one view per view of the rig Stage 1 was trained with. Messages name
-    `label` (what the user gave, e.g. a capture folder imported to `data`) or else `data`."""
+    `label` (what the user gave, e.g. a capture folder imported to `data`) or else `data`.
+    `stage1_settings`: Stage-1 inference settings of `[task]` to change (None values: the checkpoint's)."""
     label = label or data
     dev = choose_device(device)
     ds = open_dataset(data)
@@ -46,7 +49,7 @@ def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample:
     rig = ds.rig
     stage1, stage2 = get_stage("stage1"), get_stage("stage2")
     ckpt1 = load_checkpoint(stage1_ckpt, stage="stage1", rig=rig)
-    task, G1 = stage1.load_generator(ckpt1, dev, str(stage1_ckpt))
+    task, G1 = stage1.load_generator(ckpt1, dev, str(stage1_ckpt), **(stage1_settings or {}))
     task2, G2 = stage2.load_generator(load_checkpoint(stage2_ckpt, stage="stage2", rig=rig), dev, str(stage2_ckpt))
 
     rec = ds.read(sample, ["radar/if", "pose/sensor_to_world"])
@@ -75,8 +78,11 @@ def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample:
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PLY file to write.")
 @click.option("--preview", type=click.Path(path_type=Path), default=None, help="PNG of depth views and clouds.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
-def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, preview, device) -> None:
-    """Reconstruct a dense point cloud from four radar captures with trained Stage-1 and Stage-2 models."""
+def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, preview, device, **stage1_options) -> None:
+    """Reconstruct a dense point cloud from four radar captures with trained Stage-1 and Stage-2 models.
+
+    Give Stage 1 the inference settings its Stage-2 model was trained on (a reproduction plan's
+    predict-stage1 step: e.g. --test-time-mirror for `rimr reproduce cars --scale medium`)."""
     for p in (stage1_ckpt, stage2_ckpt):
         if not p.is_file():
             raise RimrError(f"{p}: checkpoint not found")
@@ -89,7 +95,8 @@ def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, previ
             data = import_captures(input_path, Path(tmp) / "captures")
         elif not (input_path / "manifest.json").is_file():
             raise RimrError(f"{input_path}: neither a capture folder ({CAPTURES_FILE}) nor a dataset (manifest.json)")
-        result = reconstruct_sample(stage1_ckpt, stage2_ckpt, data, sample, device, label=input_path)
+        result = reconstruct_sample(stage1_ckpt, stage2_ckpt, data, sample, device, label=input_path,
+                                    stage1_settings=inference_settings(stage1_options))
     out.parent.mkdir(parents=True, exist_ok=True)
     write_ply(out, result["points"].astype(np.float32),
               comment=f"rimr reconstruct, world frame, metres, from {input_path} sample {sample}")
@@ -102,6 +109,10 @@ def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, previ
     click.echo(f"rimr: wrote {out} ({len(result['points'])} points)")
     if preview is not None:
         click.echo(f"rimr: wrote {preview}")
+
+
+for _option in INFERENCE_OPTIONS:  # on a Command, click.option appends
+    reconstruct_command = _option(reconstruct_command)
 
 
 def _preview(result: dict, path: Path) -> None:

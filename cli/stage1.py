@@ -34,8 +34,8 @@ COLUMNS = [("ranging_error_m", "ranging", "m"), ("length_error_m", "length", "m"
 SILHOUETTE_COLUMNS = [("fictitious_sil_pct", "% fictitious (silhouette)", "%"),
                       ("missed_sil_pct", "% missed (silhouette)", "%")]
 
-#: inference settings of the checkpoint's [task] that predict and evaluate may change
-_TASK_OPTIONS = [
+#: inference settings of the checkpoint's [task] that predict, evaluate and reconstruct may change
+INFERENCE_OPTIONS = [
     click.option("--min-depth-m", type=finite_float(0.0), default=None,
                  help="Predicted depth below this is no surface [default: task.foreground_min_m of the checkpoint]."),
     click.option("--flying-pixel-jump-m", type=finite_float(0.0), default=None,
@@ -44,8 +44,17 @@ _TASK_OPTIONS = [
     click.option("--test-time-mirror/--no-test-time-mirror", default=None,
                  help="Also predict from the azimuth-mirrored cube and combine the two (mirror-symmetric rigs) "
                       "[default: task.test_time_mirror of the checkpoint]."),
+]
+_TASK_OPTIONS = [
+    *INFERENCE_OPTIONS,
     click.option("--workers", type=NON_NEGATIVE_INT, default=1, show_default=True, help="DataLoader worker processes."),
 ]
+
+
+def inference_settings(options: dict) -> dict:
+    """The `[task]` overrides the INFERENCE_OPTIONS of a command stand for (None = the checkpoint's)."""
+    return {"foreground_min_m": options["min_depth_m"], "flying_pixel_jump_m": options["flying_pixel_jump_m"],
+            "test_time_mirror": options["test_time_mirror"]}
 
 
 def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None, options: dict):
@@ -53,9 +62,7 @@ def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None
     ds = inference.stage.open_data(data, split, None, False, verify=inference.verify)
     if len(ds) == 0:
         raise RimrError(f"{data}: no Stage-1 items in split {split or 'all'!r}")
-    ckpt, task, G = inference.load(checkpoint, ds.rig, foreground_min_m=options["min_depth_m"],
-                                   flying_pixel_jump_m=options["flying_pixel_jump_m"],
-                                   test_time_mirror=options["test_time_mirror"])
+    ckpt, task, G = inference.load(checkpoint, ds.rig, **inference_settings(options))
     return ds, ckpt, task, G
 
 

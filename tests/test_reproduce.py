@@ -110,7 +110,7 @@ def test_unknown_plan_lists_what_exists():
 def test_plans_are_read_and_stage1_only_settings_refused_for_stage2():
     import dataclasses
     plan = load_plan("cars", "medium")
-    assert plan.stage1.flying_pixel_jump_m == 0.25 and isinstance(plan.stage1.test_time_mirror, (bool, type(None)))
+    assert plan.stage1.flying_pixel_jump_m == 0.25 and plan.stage1.test_time_mirror is True
     for key, value in (("flying_pixel_jump_m", 0.25), ("test_time_mirror", True)):
         with pytest.raises(RimrError, match=f"stage2.{key}: only Stage 1 predicts depth"):
             dataclasses.replace(plan, stage2=dataclasses.replace(plan.stage2, **{key: value}))
@@ -165,6 +165,15 @@ def test_reconstruct_from_captures_and_dataset(tmp_path, smoke_run):
         cli.main(args=args + ["--input", str(out / "data"), "--sample", "3", "--out", str(tmp_path / name)],
                  prog_name="rimr", standalone_mode=False)
     assert (tmp_path / "b.ply").read_bytes() == (tmp_path / "c.ply").read_bytes()
+    # Stage-1 inference settings reach the model: a constant 5 m image is mirror-symmetric (same cloud
+    # with the test-time mirror), and all of it is "no surface" below a 6 m minimum depth
+    cli.main(args=args + ["--input", str(out / "data"), "--sample", "3", "--out", str(tmp_path / "m.ply"),
+                          "--test-time-mirror"], prog_name="rimr", standalone_mode=False)
+    assert (tmp_path / "m.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+    with pytest.raises(RimrError, match="Stage 1 found no surface"):
+        cli.main(args=args + ["--input", str(out / "data"), "--sample", "3", "--out", str(tmp_path / "d.ply"),
+                              "--min-depth-m", "6"], prog_name="rimr", standalone_mode=False)
+    assert not (tmp_path / "d.ply").exists()
     # the untrained smoke model predicts no surface: said in one line, no file written
     with pytest.raises(RimrError, match="Stage 1 found no surface"):
         cli.main(args=["reconstruct", "--stage1", str(out / "stage1" / "checkpoint.pt"), "--stage2", str(stage2),
