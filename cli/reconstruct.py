@@ -29,7 +29,7 @@ from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file
 
 from .common import NON_NEGATIVE_INT
-from .stage1 import INFERENCE_OPTIONS, inference_settings
+from .stage1 import INFERENCE_OPTIONS, check_data_rig, inference_settings
 
 
 def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample: int, device: str = "auto",
@@ -50,6 +50,7 @@ def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample:
     stage1, stage2 = get_stage("stage1"), get_stage("stage2")
     ckpt1 = load_checkpoint(stage1_ckpt, stage="stage1", rig=rig)
     task, G1 = stage1.load_generator(ckpt1, dev, str(stage1_ckpt), **(stage1_settings or {}))
+    check_data_rig(task, rig, label)
     task2, G2 = stage2.load_generator(load_checkpoint(stage2_ckpt, stage="stage2", rig=rig), dev, str(stage2_ckpt))
 
     rec = ds.read(sample, ["radar/if", "pose/sensor_to_world"])

@@ -266,6 +266,17 @@ def _generate(plan: ReproducePlan, meshes: Path, dest: Path, seed: int, workers:
     return config, args
 
 
+def stage1_inference_args(plan: ReproducePlan) -> list[str]:
+    """The options of the plan's Stage-1 predict and evaluate steps (a key the plan leaves out adds none,
+    so other plans' step arguments stay as they were)."""
+    args = []
+    if plan.stage1.flying_pixel_jump_m is not None:
+        args += ["--flying-pixel-jump-m", str(plan.stage1.flying_pixel_jump_m)]
+    if plan.stage1.test_time_mirror is not None:
+        args.append("--test-time-mirror" if plan.stage1.test_time_mirror else "--no-test-time-mirror")
+    return args
+
+
 def _unseen_folder(option: str | None, planned: str) -> tuple[Path | None, str]:
     """(folder of the unseen meshes or None, a note when the rows are skipped)."""
     if option:
@@ -334,17 +345,14 @@ def _reproduce(plan: ReproducePlan, out: Path, experiment: str, scale: str, mesh
         return action
 
     def resolved(stage: str) -> dict:
-        """The training config the preset name and overrides stand for (so an edited preset retrains)."""
-        return load_config(plan.stage(stage).config, overrides(stage), stage=stage).to_dict()
+        """The training config the preset name and overrides stand for (so an edited preset retrains),
+        as its values that differ from the defaults (so a new option at its default does not)."""
+        return load_config(plan.stage(stage).config, overrides(stage), stage=stage).non_default()
 
     t1 = train_args("stage1", data, stage1, [])
     steps.run("train-stage1", t1, ["generate"], [stage1], trainer(t1, stage1),
               inputs=resolved("stage1"))
-    stage1_opts = []
-    if plan.stage1.flying_pixel_jump_m is not None:
-        stage1_opts = ["--flying-pixel-jump-m", str(plan.stage1.flying_pixel_jump_m)]
-    if plan.stage1.test_time_mirror is not None:  # absent: the other plans' arguments (and hashes) stay
-        stage1_opts.append("--test-time-mirror" if plan.stage1.test_time_mirror else "--no-test-time-mirror")
+    stage1_opts = stage1_inference_args(plan)
     p1 = ["predict", "stage1", "--checkpoint", str(stage1 / "checkpoint.pt"), "--data", str(data), "--out", str(pred1),
           "--device", device, *stage1_opts]
     steps.run("predict-stage1", p1, ["train-stage1"], [pred1 / "manifest.json"], lambda r: _rimr(p1))

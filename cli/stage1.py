@@ -10,6 +10,7 @@ import numpy as np
 from torch.utils.data import Subset
 
 from rimr.dataset.predictions import write_depth_predictions
+from rimr.dataset.processing import mirror_asymmetry
 from rimr.models.breakdown import grouped, picks, sample_labels
 from rimr.models.classical import classical_depth
 from rimr.models.depth_metrics import summarize, view_metrics
@@ -57,12 +58,26 @@ def inference_settings(options: dict) -> dict:
             "test_time_mirror": options["test_time_mirror"]}
 
 
+def used_settings(task) -> dict:
+    """The inference settings a task predicts with, as recorded beside its predictions and metrics."""
+    return {k: getattr(task.cfg, k) for k in ("foreground_min_m", "flying_pixel_jump_m", "test_time_mirror")}
+
+
+def check_data_rig(task, rig, label) -> None:
+    """The test-time mirror needs the data's rig mirror-symmetric too: the checkpoint is checked against
+    the data only on the fields its cubes depend on, and the antenna's polarisation is not one of them."""
+    problem = task.cfg.test_time_mirror and mirror_asymmetry(rig)
+    if problem:
+        raise RimrError(f"{label}: the test-time mirror needs a mirror-symmetric rig, but {problem}")
+
+
 def _model(inference: Inference, checkpoint: Path, data: Path, split: str | None, options: dict):
     """The Stage-1 items of `data`, and the checkpoint, task and G checked against the data's rig."""
     ds = inference.stage.open_data(data, split, None, False, verify=inference.verify)
     if len(ds) == 0:
         raise RimrError(f"{data}: no Stage-1 items in split {split or 'all'!r}")
     ckpt, task, G = inference.load(checkpoint, ds.rig, **inference_settings(options))
+    check_data_rig(task, ds.rig, data)
     return ds, ckpt, task, G
 
 
@@ -95,9 +110,8 @@ def predict(inference: Inference, checkpoint: Path, data: Path, split: str | Non
         return depth
 
     # the config as predicted with: the checkpoint's, with the inference settings this command changed
-    inference_settings = {k: getattr(task.cfg, k) for k in ("foreground_min_m", "flying_pixel_jump_m", "test_time_mirror")}
     note = {"checkpoint": str(checkpoint), "step": int(ckpt["step"]), "config": task.config.to_dict(),
-            "inference": inference_settings, "source": str(data)}
+            "inference": used_settings(task), "source": str(data)}
     entries = write_depth_predictions(ds.data, folder, depth_of_shard, note)
     click.echo(f"rimr: {len(entries)} shards with {done[0]} predicted depth images")
 
@@ -197,7 +211,8 @@ def evaluate(inference: Inference, checkpoints: list[Path], data: Path, split: s
             if cols:
                 figures[kind] = views_figure(cols, folder / f"{kind}-views.png").name
         doc = dict(results, count=len(rows["model"]), split=shown_split, checkpoint=str(checkpoint),
-                   step=int(ckpt["step"]), data=str(data), classical_method=options["classical_method"],
+                   step=int(ckpt["step"]), inference=used_settings(task), data=str(data),
+                   classical_method=options["classical_method"],
                    depth_tolerance_m=tolerance, convention=convention,
                    per_category=groups["model"]["per_category"], per_mesh=groups["model"]["per_mesh"],
                    classical_per_category=groups["classical"]["per_category"],

@@ -96,6 +96,16 @@ class Config:
         return {"stage": self.stage, "task": dataclasses.asdict(self.task),
                 "optim": dataclasses.asdict(self.optim), "train": dataclasses.asdict(self.train)}
 
+    def non_default(self) -> dict[str, Any]:
+        """`to_dict()` less the values equal to their dataclass defaults: what a step hash covers, so that
+        an option added later with a default that keeps the old behaviour changes no hash."""
+        out: dict[str, Any] = {"stage": self.stage}
+        for name in ("task", "optim", "train"):
+            section = getattr(self, name)
+            default = dataclasses.asdict(type(section)())
+            out[name] = {k: v for k, v in dataclasses.asdict(section).items() if v != default[k]}
+        return out
+
     @classmethod
     def from_dict(cls, data: dict[str, Any], task_class: type, source: str = "config") -> "Config":
         """The config of `data` (the tables of a file, or `to_dict()` output) whose `[task]` table is a

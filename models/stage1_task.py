@@ -30,10 +30,13 @@ whose errors are not the same (G is not mirror-equivariant) are combined: withou
 the two depth outputs are averaged; with it, the foreground probability is the mean of the two
 sigmoid(f), a pixel is surface where that mean exceeds 1/2, and its depth is the mean of the two depths
 weighted by their probabilities (a depth whose own branch says "no surface" is untrained there and
-should not pull the other). The learning curves during training use the single pass. Exact at the
-output's resolution up to the output resize: G's target is the camera image resized with the pixel at
-each output pixel's centre, which is symmetric only when the camera width is an odd multiple of the
-output's (a quarter output pixel off otherwise, e.g. 256 -> 64).
+pulls the result only as much as its probability). Without the head, a branch at 0 ("no surface")
+and one at the object's depth average to a point in between, the blend the head exists to avoid; no
+plan uses the mirror without the head. The learning curves during training use the single pass.
+Exact at the output's resolution up to the output resize: G's target is the camera image resized with
+the pixel at each output pixel's centre, which maps to its mirror only when that resize is symmetric
+(an integer ratio k that is odd; for an even k the sampled column is 1/k of an output pixel off the
+mirror's, e.g. a quarter for 256 -> 64).
 """
 from __future__ import annotations
 

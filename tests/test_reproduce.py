@@ -109,8 +109,18 @@ def test_unknown_plan_lists_what_exists():
 
 def test_plans_are_read_and_stage1_only_settings_refused_for_stage2():
     import dataclasses
+
+    from rimr.cli.reproduce import stage1_inference_args
+    from rimr.models.stages import load_config
     plan = load_plan("cars", "medium")
-    assert plan.stage1.flying_pixel_jump_m == 0.25 and plan.stage1.test_time_mirror is True
+    assert stage1_inference_args(plan) == ["--flying-pixel-jump-m", "0.25", "--test-time-mirror"]
+    assert stage1_inference_args(load_plan("cars", "smoke")) == ["--flying-pixel-jump-m", "0.25"]
+    assert stage1_inference_args(load_plan("cars", "small")) == []
+    # step hashes cover the values that differ from the defaults: options at their default add nothing
+    hashed = load_config("cpu", ["task.foreground_head=true"], stage="stage1").non_default()
+    assert hashed["task"]["foreground_head"] is True and hashed["task"]["cube_pool"] == (2, 2, 2)
+    assert not {"test_time_mirror", "mirror_augment", "gan_weight"} & set(hashed["task"])
+    assert hashed["optim"] == {"epochs": 25, "decay_epochs": 12}
     for key, value in (("flying_pixel_jump_m", 0.25), ("test_time_mirror", True)):
         with pytest.raises(RimrError, match=f"stage2.{key}: only Stage 1 predicts depth"):
             dataclasses.replace(plan, stage2=dataclasses.replace(plan.stage2, **{key: value}))
@@ -174,6 +184,14 @@ def test_reconstruct_from_captures_and_dataset(tmp_path, smoke_run):
         cli.main(args=args + ["--input", str(out / "data"), "--sample", "3", "--out", str(tmp_path / "d.ply"),
                               "--min-depth-m", "6"], prog_name="rimr", standalone_mode=False)
     assert not (tmp_path / "d.ply").exists()
+    # a model that is not mirror-symmetric: the option changes its depth
+    import torch
+    ckpt = torch.load(stage1, weights_only=True)
+    ckpt["models"]["G"]["last.weight"].normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+    torch.save(ckpt, tmp_path / "stage1-uneven.pt")
+    one, two = (reconstruct_sample(tmp_path / "stage1-uneven.pt", stage2, out / "data", 3,
+                                   stage1_settings={"test_time_mirror": on})["depth"] for on in (False, True))
+    assert (one > 0).mean() > 0.2 and not np.array_equal(one, two)
     # the untrained smoke model predicts no surface: said in one line, no file written
     with pytest.raises(RimrError, match="Stage 1 found no surface"):
         cli.main(args=["reconstruct", "--stage1", str(out / "stage1" / "checkpoint.pt"), "--stage2", str(stage2),

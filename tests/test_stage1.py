@@ -229,7 +229,8 @@ def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
     assert sample["camera/depth"].shape == (2, 48, 64)
     assert np.array_equal(sample["object/box"], src["object/box"])
     assert not out.has("radar/if")
-    # the test-time mirror, an inference setting: other depth, same folder layout
+    # the test-time mirror, an inference setting: recorded with the predictions (the equivariance test
+    # below checks what it does to depth)
     _cli(["predict", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--out",
           str(tmp_path / "pred-mirror"), "--workers", "0", "--test-time-mirror"])
     mirrored = open_dataset(tmp_path / "pred-mirror")
@@ -240,11 +241,12 @@ def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
 
     capsys.readouterr()
     _cli(["evaluate", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--split", "all",
-          "--out", str(ev), "--workers", "0"])
+          "--out", str(ev), "--workers", "0", "--test-time-mirror"])
     table = capsys.readouterr().out
     assert "| classical (cfar) |" in table and "3DRIMR cars (paper)" in table
     metrics = json.loads((ev / "metrics.json").read_text())
     assert metrics["count"] == 8
+    assert metrics["inference"] == {"foreground_min_m": 1.0, "flying_pixel_jump_m": 0.25, "test_time_mirror": True}
     for method in ("model", "classical"):
         for key in ("ranging_error_m", "length_error_m", "width_error_m", "height_error_m",
                     "orientation_error_deg", "fictitious_pct", "missed_pct"):
@@ -376,3 +378,17 @@ def test_test_time_mirror_is_refused_for_an_asymmetric_rig():
     bent = load_rig("iwr6843isk", {"array": {"rx": [[0, 0], [1, 0], [3, 0]]}})
     with pytest.raises(ConfigError, match="test_time_mirror needs a mirror-symmetric rig, but its virtual"):
         Stage1Task(cfg, PAPER_INFO, rig=bent, losses=False)
+
+
+def test_the_test_time_mirror_checks_the_datas_rig_too():
+    # a checkpoint is checked against the data on the fields its cubes depend on; polarisation is not one
+    from types import SimpleNamespace
+
+    from rimr.cli.stage1 import check_data_rig
+    from rimr.simulator.errors import RimrError
+    slant = load_rig("iwr6843isk", {"antenna": {"polarization_deg": 45.0}})
+    on, off = (SimpleNamespace(cfg=SimpleNamespace(test_time_mirror=v)) for v in (True, False))
+    with pytest.raises(RimrError, match="caps9: the test-time mirror needs a mirror-symmetric rig, but antenna.polarization_deg = 45.0"):
+        check_data_rig(on, slant, "caps9")
+    check_data_rig(off, slant, "caps9")
+    check_data_rig(on, load_rig("iwr6843isk"), "caps9")
