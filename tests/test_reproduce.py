@@ -114,8 +114,9 @@ def test_plans_are_read_and_stage1_only_settings_refused_for_stage2():
     from rimr.models.stages import load_config
     plan = load_plan("cars", "medium")
     assert stage1_inference_args(plan) == ["--flying-pixel-jump-m", "0.25", "--test-time-mirror"]
-    assert stage1_inference_args(load_plan("cars", "smoke")) == ["--flying-pixel-jump-m", "0.25"]
-    assert stage1_inference_args(load_plan("cars", "small")) == []
+    for other in ("smoke", "small"):  # the plans without the key keep their step arguments
+        assert stage1_inference_args(load_plan("cars", other)) == ["--flying-pixel-jump-m", "0.25"]
+    assert stage1_inference_args(load_plan("cars", "paper")) == []
     # step hashes cover the values that differ from the defaults: options at their default add nothing
     hashed = load_config("cpu", ["task.foreground_head=true"], stage="stage1").non_default()
     assert hashed["task"]["foreground_head"] is True and hashed["task"]["cube_pool"] == (2, 2, 2)
