@@ -29,7 +29,7 @@ from rimr.simulator.errors import RimrError
 from rimr.simulator.files import atomic_file
 
 from .common import NON_NEGATIVE_INT
-from .stage1 import INFERENCE_OPTIONS, check_data_rig, inference_settings
+from .stage1 import check_data_rig, inference_options, inference_settings
 
 
 def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample: int, device: str = "auto",
@@ -79,6 +79,7 @@ def reconstruct_sample(stage1_ckpt: Path, stage2_ckpt: Path, data: Path, sample:
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PLY file to write.")
 @click.option("--preview", type=click.Path(path_type=Path), default=None, help="PNG of depth views and clouds.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
+@inference_options
 def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, preview, device, **stage1_options) -> None:
     """Reconstruct a dense point cloud from four radar captures with trained Stage-1 and Stage-2 models.
 
@@ -110,10 +111,6 @@ def reconstruct_command(stage1_ckpt, stage2_ckpt, input_path, sample, out, previ
     click.echo(f"rimr: wrote {out} ({len(result['points'])} points)")
     if preview is not None:
         click.echo(f"rimr: wrote {preview}")
-
-
-for _option in INFERENCE_OPTIONS:  # on a Command, click.option appends
-    reconstruct_command = _option(reconstruct_command)
 
 
 def _preview(result: dict, path: Path) -> None:

@@ -52,15 +52,26 @@ _TASK_OPTIONS = [
 ]
 
 
+#: option of INFERENCE_OPTIONS -> the `[task]` key it sets
+_SETTING_OF_OPTION = {"min_depth_m": "foreground_min_m", "flying_pixel_jump_m": "flying_pixel_jump_m",
+                      "test_time_mirror": "test_time_mirror"}
+
+
+def inference_options(command):
+    """Decorator: a command's INFERENCE_OPTIONS (reconstruct's; predict and evaluate get them via the stage)."""
+    for option in reversed(INFERENCE_OPTIONS):
+        command = option(command)
+    return command
+
+
 def inference_settings(options: dict) -> dict:
     """The `[task]` overrides the INFERENCE_OPTIONS of a command stand for (None = the checkpoint's)."""
-    return {"foreground_min_m": options["min_depth_m"], "flying_pixel_jump_m": options["flying_pixel_jump_m"],
-            "test_time_mirror": options["test_time_mirror"]}
+    return {key: options[option] for option, key in _SETTING_OF_OPTION.items()}
 
 
 def used_settings(task) -> dict:
     """The inference settings a task predicts with, as recorded beside its predictions and metrics."""
-    return {k: getattr(task.cfg, k) for k in ("foreground_min_m", "flying_pixel_jump_m", "test_time_mirror")}
+    return {key: getattr(task.cfg, key) for key in _SETTING_OF_OPTION.values()}
 
 
 def check_data_rig(task, rig, label) -> None:
