@@ -50,6 +50,8 @@ class StagePlan:
     flying_pixel_jump_m: float | None = None
     #: Stage 1 only: `--test-time-mirror` of its predict and evaluate steps (None = the checkpoint's)
     test_time_mirror: bool | None = None
+    #: Stage 1 only: `--test-time-range-shift` of its predict and evaluate steps (None = the checkpoint's)
+    test_time_range_shift: int | None = None
 
     def __post_init__(self) -> None:
         if self.steps < 0:
@@ -89,7 +91,7 @@ class ReproducePlan:
         if (self.split is None) == (self.test_fraction is None):
             raise RimrError(f"give exactly one of split and test_fraction, got {self.split!r} and "
                             f"{self.test_fraction!r}")
-        for key in ("flying_pixel_jump_m", "test_time_mirror"):
+        for key in ("flying_pixel_jump_m", "test_time_mirror", "test_time_range_shift"):
             if getattr(self.stage2, key) is not None:
                 raise RimrError(f"stage2.{key}: only Stage 1 predicts depth")
         if not self.variants:
@@ -274,6 +276,8 @@ def stage1_inference_args(plan: ReproducePlan) -> list[str]:
         args += ["--flying-pixel-jump-m", str(plan.stage1.flying_pixel_jump_m)]
     if plan.stage1.test_time_mirror is not None:
         args.append("--test-time-mirror" if plan.stage1.test_time_mirror else "--no-test-time-mirror")
+    if plan.stage1.test_time_range_shift is not None:
+        args += ["--test-time-range-shift", str(plan.stage1.test_time_range_shift)]
     return args
 
 

@@ -45,6 +45,10 @@ INFERENCE_OPTIONS = [
     click.option("--test-time-mirror/--no-test-time-mirror", default=None,
                  help="Also predict from the azimuth-mirrored cube and combine the two (mirror-symmetric rigs) "
                       "[default: task.test_time_mirror of the checkpoint]."),
+    click.option("--test-time-range-shift", type=NON_NEGATIVE_INT, default=None,
+                 help="Also predict from the cube moved this many range bins nearer and as many farther, each "
+                      "depth moved back, and combine all passes (0 = off) "
+                      "[default: task.test_time_range_shift of the checkpoint]."),
 ]
 _TASK_OPTIONS = [
     *INFERENCE_OPTIONS,
@@ -54,7 +58,7 @@ _TASK_OPTIONS = [
 
 #: option of INFERENCE_OPTIONS -> the `[task]` key it sets
 _SETTING_OF_OPTION = {"min_depth_m": "foreground_min_m", "flying_pixel_jump_m": "flying_pixel_jump_m",
-                      "test_time_mirror": "test_time_mirror"}
+                      "test_time_mirror": "test_time_mirror", "test_time_range_shift": "test_time_range_shift"}
 
 
 def inference_options(command):

@@ -66,6 +66,10 @@ class Stage1Config:
     #: scene's cube, same rig condition as mirror_augment) and combine the two, the second flipped back
     #: (see "Test-time mirror" in models/stage1_task.py); off = paper
     test_time_mirror: bool = False
+    #: our option, an inference setting: also predict from the cube moved this many range bins nearer
+    #: and as many farther, each depth moved back, and combine all passes (see "Test-time range shift"
+    #: in models/stage1_task.py); 0 = off, as in the paper
+    test_time_range_shift: int = 0
     gan_weight: float = 1.0
     l1_weight: float = 1000.0
     perceptual_weight: float = 20.0
@@ -90,6 +94,8 @@ class Stage1Config:
         for name in ("encoder_channels", "decoder_channels", "disc_channels", "cube_pool"):
             if min(getattr(self, name)) < 1:
                 raise ConfigError(f"task.{name} must be positive, got {list(getattr(self, name))}")
+        if self.test_time_range_shift < 0:
+            raise ConfigError(f"task.test_time_range_shift must be >= 0 bins, got {self.test_time_range_shift}")
         if self.skip_values < 1 or self.disc_head_channels < 1:
             raise ConfigError("task.skip_values and task.disc_head_channels must be >= 1")
         if min(self.output_size) < 0 or (0 in self.output_size and self.output_size != (0, 0)):

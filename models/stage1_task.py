@@ -37,6 +37,18 @@ Exact at the output's resolution up to the output resize: G's target is the came
 the pixel at each output pixel's centre, which maps to its mirror only when that resize is symmetric
 (an integer ratio k that is odd; for an even k the sampled column is 1/k of an output pixel off the
 mirror's, e.g. a quarter for 256 -> 64).
+
+Test-time range shift (our option `task.test_time_range_shift` = k, an inference setting, 0 = off as
+in the paper). G also sees the cube with every return moved k range bins of the data nearer and k
+farther (the bins that come in repeat the edge bin: `shift_range`), and the depth of each of those
+outputs is moved back by k bins' range (k * c fs / (2 slope N), the rig's bin, so the rig is needed).
+With the mirror, each of the three cubes is also seen mirrored: 2 or 6 passes. All passes are
+combined as the mirror's two are (`combined`). A pure radial move of every return is what the cube
+shift is; the depth image holds z-depth, which a radial move of D changes by D cos(theta) at a pixel
+theta off the optical axis: treating it as D errs by D (1 - cos theta), of opposite signs for the
+nearer and farther pass, so their mean cancels it to first order (up to unequal foreground weights).
+The shifted cubes are scenes the training set holds only approximately (a car moved radially keeps
+its angular size here): the setting is chosen on a val split, not derived.
 """
 from __future__ import annotations
 
@@ -49,7 +61,7 @@ import torch.nn.functional as F
 from matplotlib import colormaps
 from torch import nn
 
-from rimr.dataset.processing import azimuth_mirror_index, mirror_asymmetry
+from rimr.dataset.processing import azimuth_mirror_index, mirror_asymmetry, range_axis_m
 from rimr.dataset.processing_torch import radar_cube
 from rimr.dataset.stage1 import Stage1Dataset, normalize_cube
 from rimr.simulator.radar.rig import Rig
@@ -69,15 +81,28 @@ def resize_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(depth[:, None], size=size, mode="nearest-exact")[:, 0]
 
 
-def mirror_combined(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Two outputs [B, 1 or 2, H, W] of G for one view -> one (see "Test-time mirror"): the mean of a
-    depth-only output; for the foreground head, [depth weighted by foreground probability, logit of
+def combined(outputs: list[torch.Tensor]) -> torch.Tensor:
+    """Several outputs [B, 1 or 2, H, W] of G for one view -> one (see "Test-time mirror"): the mean of
+    depth-only outputs; for the foreground head, [depth weighted by foreground probability, logit of
     the mean probability]."""
-    if a.shape[1] == 1:
-        return 0.5 * (a + b)
-    pa, pb = torch.sigmoid(a[:, 1:]), torch.sigmoid(b[:, 1:])
-    depth = (pa * a[:, :1] + pb * b[:, :1]) / (pa + pb).clamp_min(1e-12)
-    return torch.cat([depth, torch.logit(0.5 * (pa + pb), eps=1e-7)], 1)
+    if outputs[0].shape[1] == 1:
+        return sum(outputs) / len(outputs)
+    probs = [torch.sigmoid(o[:, 1:]) for o in outputs]
+    depth = sum(p * o[:, :1] for p, o in zip(probs, outputs)) / sum(probs).clamp_min(1e-12)
+    return torch.cat([depth, torch.logit(sum(probs) / len(probs), eps=1e-7)], 1)
+
+
+def shift_range(cube: torch.Tensor, bins: int) -> torch.Tensor:
+    """[..., R] cubes with every return moved `bins` range bins farther (nearer where negative); the
+    bins that come in repeat the edge bin they come in at."""
+    n = cube.shape[-1]
+    if not -n < bins < n:
+        raise ValueError(f"a range shift of {bins} bins needs more than {abs(bins)} range bins, got {n}")
+    if bins > 0:
+        return torch.cat([cube[..., :1].expand(*cube.shape[:-1], bins), cube[..., :-bins]], -1)
+    if bins < 0:
+        return torch.cat([cube[..., -bins:], cube[..., -1:].expand(*cube.shape[:-1], -bins)], -1)
+    return cube
 
 
 class Stage1Task(GanTask):
@@ -106,6 +131,8 @@ class Stage1Task(GanTask):
             if problem:  # the rig must map a mirrored scene to a mirrored cube
                 name = "" if rig is None else f" of rig {rig.name!r}"
                 raise ConfigError(f"task.{key} needs a mirror-symmetric rig, but {problem}{name}")
+        if self.cfg.test_time_range_shift and rig is None:
+            raise ConfigError("task.test_time_range_shift needs the data's rig (the size of its range bins)")
 
     def build_networks(self) -> dict[str, nn.Module]:
         G = GeneratorR2I(self.cfg, self.net_cube, self.out_size)
@@ -198,12 +225,30 @@ class Stage1Task(GanTask):
 
     @torch.no_grad()
     def predict(self, G: nn.Module, cube: torch.Tensor) -> torch.Tensor:
-        """[B, Az, El, R] dataset cubes -> [B, H, W] metric depth at the model's output size, 0 = none."""
-        out = G(self.prepare_cube(cube)).float()
-        if self.cfg.test_time_mirror:
-            index = torch.as_tensor(azimuth_mirror_index(cube.shape[1]), device=cube.device)
-            out = mirror_combined(out, G(self.prepare_cube(cube[:, index])).float().flip(-1))
-        return self._depth(out)
+        """[B, Az, El, R] dataset cubes -> [B, H, W] metric depth at the model's output size, 0 = none;
+        one pass of G, or the test-time mirror's and range shift's passes combined."""
+        outputs = self.passes(G, cube)
+        return self._depth(outputs[0] if len(outputs) == 1 else combined(outputs))
+
+    @torch.no_grad()
+    def passes(self, G: nn.Module, cube: torch.Tensor) -> list[torch.Tensor]:
+        """G's outputs [B, 1 or 2, H, W] for the cubes, one per test-time pass, each brought back to the
+        view's own frame (mirrored ones flipped back, shifted ones' depth moved back); the first is the
+        plain pass."""
+        k = self.cfg.test_time_range_shift
+        mirror = (torch.as_tensor(azimuth_mirror_index(cube.shape[1]), device=cube.device)
+                  if self.cfg.test_time_mirror else None)
+        outputs = []
+        for bins in ((0, -k, k) if k else (0,)):
+            shifted = shift_range(cube, bins)
+            passes = [G(self.prepare_cube(shifted)).float()]
+            if mirror is not None:
+                passes.append(G(self.prepare_cube(shifted[:, mirror])).float().flip(-1))
+            if bins:  # back to the view's own range: the depth channel less the shift (normalised)
+                back = bins * float(range_axis_m(self.rig)[1]) / self.cfg.max_depth_m
+                passes = [torch.cat([o[:, :1] - back, o[:, 1:]], 1) for o in passes]
+            outputs += passes
+        return outputs
 
     @torch.no_grad()
     def errors(self, G: nn.Module) -> dict[str, torch.Tensor]:

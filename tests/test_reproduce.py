@@ -120,9 +120,9 @@ def test_plans_are_read_and_stage1_only_settings_refused_for_stage2():
     # step hashes cover the values that differ from the defaults: options at their default add nothing
     hashed = load_config("cpu", ["task.foreground_head=true"], stage="stage1").non_default()
     assert hashed["task"]["foreground_head"] is True and hashed["task"]["cube_pool"] == (2, 2, 2)
-    assert not {"test_time_mirror", "mirror_augment", "gan_weight"} & set(hashed["task"])
+    assert not {"test_time_mirror", "test_time_range_shift", "mirror_augment", "gan_weight"} & set(hashed["task"])
     assert hashed["optim"] == {"epochs": 25, "decay_epochs": 12}
-    for key, value in (("flying_pixel_jump_m", 0.25), ("test_time_mirror", True)):
+    for key, value in (("flying_pixel_jump_m", 0.25), ("test_time_mirror", True), ("test_time_range_shift", 2)):
         with pytest.raises(RimrError, match=f"stage2.{key}: only Stage 1 predicts depth"):
             dataclasses.replace(plan, stage2=dataclasses.replace(plan.stage2, **{key: value}))
 

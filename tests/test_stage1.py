@@ -15,7 +15,8 @@ from rimr.dataset import processing
 from rimr.dataset.shards import open_dataset
 from rimr.models.classical import classical_depth
 from rimr.models.stage1_networks import orient_cube, skip_map
-from rimr.models.stage1_task import Stage1Task, mirror_combined
+from rimr.models.stage1_task import Stage1Task, combined, shift_range
+from rimr.models.config import ConfigError
 from rimr.models.stages import load_config
 from rimr.models.trainer import Trainer
 from rimr.simulator.geometry import spherical_to_sensor
@@ -229,15 +230,16 @@ def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
     assert sample["camera/depth"].shape == (2, 48, 64)
     assert np.array_equal(sample["object/box"], src["object/box"])
     assert not out.has("radar/if")
-    # the test-time mirror, an inference setting: recorded with the predictions (the equivariance test
-    # below checks what it does to depth)
+    # the test-time mirror and range shift, inference settings: recorded with the predictions (the
+    # equivariance and shift tests below check what they do to depth)
     _cli(["predict", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--out",
-          str(tmp_path / "pred-mirror"), "--workers", "0", "--test-time-mirror"])
+          str(tmp_path / "pred-mirror"), "--workers", "0", "--test-time-mirror", "--test-time-range-shift", "1"])
     mirrored = open_dataset(tmp_path / "pred-mirror")
     assert mirrored.read(3, ["camera/depth"])["camera/depth"].shape == (2, 48, 64)
     for folder, on in ((pred, False), (tmp_path / "pred-mirror", True)):  # what made them, in the manifest
         made = json.loads((folder / "manifest.json").read_text())["stage1_prediction"]
         assert made["inference"]["test_time_mirror"] is on
+        assert made["inference"]["test_time_range_shift"] == (1 if on else 0)
 
     capsys.readouterr()
     _cli(["evaluate", "stage1", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--split", "all",
@@ -246,7 +248,8 @@ def test_train_predict_evaluate_through_the_cli(tmp_path, capsys):
     assert "| classical (cfar) |" in table and "3DRIMR cars (paper)" in table
     metrics = json.loads((ev / "metrics.json").read_text())
     assert metrics["count"] == 8
-    assert metrics["inference"] == {"foreground_min_m": 1.0, "flying_pixel_jump_m": 0.25, "test_time_mirror": True}
+    assert metrics["inference"] == {"foreground_min_m": 1.0, "flying_pixel_jump_m": 0.25, "test_time_mirror": True,
+                                    "test_time_range_shift": 0}
     for method in ("model", "classical"):
         for key in ("ranging_error_m", "length_error_m", "width_error_m", "height_error_m",
                     "orientation_error_deg", "fictitious_pct", "missed_pct"):
@@ -359,16 +362,72 @@ def test_test_time_mirror_makes_the_prediction_mirror_equivariant():
         assert not torch.equal(both, once)
 
 
-def test_mirror_combined_weights_depth_by_foreground_probability():
+def test_combined_weights_depth_by_foreground_probability():
     a = torch.tensor([0.4, 3.0]).view(1, 2, 1, 1)  # surely surface at 0.4
     b = torch.tensor([0.9, -3.0]).view(1, 2, 1, 1)  # surely none; its depth is untrained there
-    out = mirror_combined(a, b)
+    out = combined([a, b])
     pa, pb = 1 / (1 + math.exp(-3.0)), 1 / (1 + math.exp(3.0))
     assert float(out[0, 0]) == pytest.approx((pa * 0.4 + pb * 0.9) / (pa + pb), rel=1e-6)
     assert float(out[0, 1]) == pytest.approx(0.0, abs=1e-6)  # mean probability 1/2
     c = torch.tensor([0.2, 1.0]).view(1, 2, 1, 1)
-    assert float(torch.sigmoid(mirror_combined(a, c)[0, 1])) == pytest.approx((pa + 1 / (1 + math.exp(-1))) / 2)
-    assert torch.equal(mirror_combined(a[:, :1], b[:, :1]), 0.5 * (a[:, :1] + b[:, :1]))  # no head: the mean
+    assert float(torch.sigmoid(combined([a, c])[0, 1])) == pytest.approx((pa + 1 / (1 + math.exp(-1))) / 2)
+    assert torch.equal(combined([a[:, :1], b[:, :1]]), 0.5 * (a[:, :1] + b[:, :1]))  # no head: the mean
+
+
+def test_shift_range_moves_every_return_and_repeats_the_edge_bin():
+    cube = torch.arange(12.0).view(1, 2, 6)
+    assert torch.equal(shift_range(cube, 2), torch.tensor([[[0, 0, 0, 1, 2, 3], [6, 6, 6, 7, 8, 9.0]]]))
+    assert torch.equal(shift_range(cube, -2), torch.tensor([[[2, 3, 4, 5, 5, 5], [8, 9, 10, 11, 11, 11.0]]]))
+    assert shift_range(cube, 0) is cube
+    with pytest.raises(ValueError, match="needs more than 6 range bins, got 6"):
+        shift_range(cube, -6)
+
+
+class RangeOfPeak(torch.nn.Module):
+    """A G that moves with range exactly: depth = range of each (pooled) angle cell's strongest bin,
+    surely surface everywhere."""
+
+    def __init__(self, bin_m, max_depth_m, size):
+        super().__init__()
+        self.bin_m, self.max_depth_m, self.size = bin_m, max_depth_m, size
+
+    def forward(self, x):  # B 1 El Az R
+        depth = (x[:, 0].argmax(-1).float() * self.bin_m / self.max_depth_m)[:, None]
+        depth = F.interpolate(depth, size=self.size, mode="nearest")
+        return torch.cat([depth, torch.full_like(depth, 5.0)], 1)
+
+
+def test_test_time_range_shift_moves_each_pass_back_by_its_shift():
+    # For a G that follows the returns in range, the nearer and farther passes give the same depth as
+    # the cube's own once each is moved back: the combined prediction equals the single pass. Moving a
+    # pass back by the wrong amount or sign would put it one pooled bin (8 cm) off.
+    rig = load_rig("3drimr-2snap")
+    bin_m = float(processing.range_axis_m(rig)[1])
+    assert bin_m == pytest.approx(0.04, rel=0.01)
+    g = torch.Generator().manual_seed(5)
+    cube = 0.5 * torch.rand(2, 64, 64, 256, generator=g)
+    peak = torch.randint(40, 200, (2, 64, 64, 1), generator=g)
+    cube.scatter_(-1, peak, 1.0)
+    over = ["train.device=cpu", "task.perceptual_weight=0", "task.foreground_head=true", "task.cube_pool=[2,2,2]"]
+    plain = Stage1Task(load_config("cpu", over, stage="stage1"), PAPER_INFO, rig=rig, losses=False)
+    G = RangeOfPeak(2 * bin_m, plain.cfg.max_depth_m, plain.out_size)
+    once = plain.predict(G, cube)
+    assert float((once > 0).float().mean()) > 0.9
+    for k in (2, 4):  # whole pooled bins: every pass sees the same peak cell
+        task = Stage1Task(load_config("cpu", [*over, f"task.test_time_range_shift={k}"], stage="stage1"),
+                          PAPER_INFO, rig=rig, losses=False)
+        passes = task.passes(G, cube)
+        assert len(passes) == 3
+        for out in passes:  # each on its own: a wrong sign would cancel in the mean of the pair
+            torch.testing.assert_close(out, passes[0], rtol=0, atol=1e-6)
+        torch.testing.assert_close(task.predict(G, cube), once, rtol=0, atol=1e-5)
+    moved = plain.predict(G, shift_range(cube, 4))  # the scene 4 bins farther: deeper by 2 pooled bins
+    assert float((moved - once)[once > 0].mean()) == pytest.approx(4 * bin_m, rel=1e-3)
+    with pytest.raises(ConfigError, match="test_time_range_shift needs the data's rig"):
+        Stage1Task(load_config("cpu", [*over, "task.test_time_range_shift=2"], stage="stage1"), PAPER_INFO,
+                   losses=False)
+    with pytest.raises(ConfigError, match="test_time_range_shift must be >= 0 bins, got -1"):
+        load_config("cpu", [*over, "task.test_time_range_shift=-1"], stage="stage1")
 
 
 def test_test_time_mirror_is_refused_for_an_asymmetric_rig():
